@@ -1,4 +1,11 @@
-"""TransformerTD3Policy: TD3's actor and twin critics, each reading the context window through TrXL-I."""
+"""
+Context Transformer policies: an actor and critics that each read the context window through TrXL-I.
+
+The parts that do not depend on the algorithm live here once: ``ContextCritic`` (one encoder per
+Q-network, TD3/SAC's twin Q-values or TQC's quantiles), its stacked form ``BatchedContextCritic`` and
+``ContextPolicyMixin`` (settings, checks, critic construction, saving). ``TransformerTD3Policy`` is the
+TD3 / CONTHER policy; the SAC and TQC ones are in ``sb3_conther.sac_policies``.
+"""
 
 from __future__ import annotations
 
@@ -8,9 +15,9 @@ from typing import Any
 
 import torch as th
 from gymnasium import spaces
-from stable_baselines3.common.policies import ContinuousCritic
-from stable_baselines3.common.preprocessing import preprocess_obs
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.policies import BaseModel, BasePolicy
+from stable_baselines3.common.preprocessing import get_action_dim, preprocess_obs
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, create_mlp
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
@@ -19,6 +26,7 @@ from sb3_conther.torch_layers import (
     ContextTransformerExtractor,
     StackedLinear,
     StackedTrXLIEncoder,
+    TransformerSettings,
     goal_tokens,
     stacked_linear,
 )
@@ -27,24 +35,34 @@ from sb3_conther.wrappers import check_goal_space
 POLICY_ALIAS = "ContextTransformerPolicy"
 
 
-class ContextCritic(ContinuousCritic):
+class ContextCritic(BaseModel):
     """
-    Twin critics with one context encoder per Q-value (CONTHER, section II-C).
+    Critics with one context encoder per Q-network (CONTHER, section II-C), for TD3, SAC and TQC.
 
-    SB3's ``ContinuousCritic`` feeds every Q-network from one features extractor; here Q_j reads the
-    window through its own ``features_extractors[j]``. The action joins after the encoder, at the head's
-    input: ``Q_j(s, a) = head_j(cat(encoder_j(s), a))``, so the actor's gradient reaches ``a`` even when
-    the encoders run under ``no_grad`` (``q1_forward``, ``all_q_forward``).
+    Q_j reads the window through its own ``features_extractors[j]`` and its own head ``qf{j}``. The action
+    joins after the encoder, at the head's input: ``Q_j(s, a) = head_j(cat(encoder_j(s), a))``, so the
+    actor's gradient reaches ``a`` even when the encoders run under ``no_grad`` (``q1_forward``,
+    ``all_q_forward``).
+
+    One class serves SB3's two critic interfaces, which differ in the head's width and in what
+    ``forward`` returns: with ``n_quantiles=None`` it is ``ContinuousCritic``'s (TD3, SAC: one value per
+    head, a tuple of (batch, 1) tensors); with ``n_quantiles=N`` it is sb3-contrib TQC's ``Critic``
+    (N quantiles per head, one (batch, n_critics, N) tensor, and ``quantiles_total``). It subclasses
+    neither: both build their heads around a single features extractor, which would have to be
+    deleted again (as TQC's own ``Critic(BaseModel)`` does, the heads are built here directly).
+    Modules are registered in ``ContinuousCritic``'s order (heads, then encoders), with its names
+    (``qf{j}``): state dicts and optimizer states saved by sb3_conther 0.1.0 load unchanged.
 
     :param observation_space: Observation space.
     :param action_space: Action space.
     :param net_arch: Hidden layer sizes of each Q head.
-    :param features_extractors: One features extractor per Q-value (``n_critics`` distinct modules).
+    :param features_extractors: One features extractor per Q-network (``n_critics`` distinct modules).
     :param features_dim: Output size of each features extractor.
     :param activation_fn: Activation function of the heads.
     :param normalize_images: Whether to divide image observations by 255.
-    :param n_critics: Number of Q-values.
+    :param n_critics: Number of Q-networks.
     :param share_features_extractor: Must be False: each Q has its own encoder, none is the actor's.
+    :param n_quantiles: None for one Q-value per network (TD3, SAC), or TQC's number of quantiles per network.
     """
 
     def __init__(
@@ -58,37 +76,58 @@ class ContextCritic(ContinuousCritic):
         normalize_images: bool = True,
         n_critics: int = 2,
         share_features_extractor: bool = False,
+        n_quantiles: int | None = None,
     ) -> None:
         if share_features_extractor:
-            raise ValueError("ContextCritic gives every Q-value its own encoder; share_features_extractor must be False.")
+            raise ValueError(
+                f"{type(self).__name__} gives every Q-network its own encoder; pass share_features_extractor=False."
+            )
         if len(features_extractors) != n_critics:
             raise ValueError(
-                f"ContextCritic needs one features extractor per critic: got {len(features_extractors)} for {n_critics}."
+                f"{type(self).__name__} needs one features extractor per critic: got {len(features_extractors)} "
+                f"for n_critics={n_critics}."
             )
-        # The parent builds the n_critics heads (input features_dim + action_dim) around one extractor;
-        # the encoders then move to a list of their own, one per head.
-        super().__init__(
-            observation_space,
-            action_space,
-            net_arch,
-            features_extractor=features_extractors[0],
-            features_dim=features_dim,
-            activation_fn=activation_fn,
-            normalize_images=normalize_images,
-            n_critics=n_critics,
-            share_features_extractor=False,
-        )
+        if n_quantiles is not None and n_quantiles < 1:
+            raise ValueError(f"n_quantiles must be >= 1 (TQC's quantiles per critic) or None, got {n_quantiles}.")
+        super().__init__(observation_space, action_space, normalize_images=normalize_images)
+        # BaseModel sets features_extractor = None; there is none to share, so there is no such attribute.
         del self.features_extractor
+        self.share_features_extractor = False
+        self.n_critics = n_critics
+        self.n_quantiles = n_quantiles
+        # TQC's train() reads these two: all quantiles, and (through n_critics) how many it drops.
+        self.quantiles_total = n_critics * (1 if n_quantiles is None else n_quantiles)
+        action_dim = get_action_dim(action_space)
+        self.q_networks: list[nn.Module] = []
+        for j in range(n_critics):
+            q_net = nn.Sequential(*create_mlp(features_dim + action_dim, n_quantiles or 1, net_arch, activation_fn))
+            self.add_module(f"qf{j}", q_net)
+            self.q_networks.append(q_net)
         self.features_extractors = nn.ModuleList(features_extractors)
+        self._finish_layout()
+
+    def _finish_layout(self) -> None:
+        """Called at the end of ``__init__``: a subclass that changes how the critics are stored does it here."""
 
     def _preprocess(self, obs: PyTorchObs) -> PyTorchObs:
         return preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)
 
-    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+    def _outputs(self, q_values: tuple[th.Tensor, ...]) -> tuple[th.Tensor, ...] | th.Tensor:
+        """Each network's (batch, width) output in the interface of the algorithm: a tuple, or TQC's stack."""
+        return q_values if self.n_quantiles is None else th.stack(q_values, dim=1)
+
+    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> Any:
+        """
+        :param obs: Observation.
+        :param actions: Actions.
+        :return: One (batch, 1) tensor per critic, or with ``n_quantiles`` one (batch, n_critics, n_quantiles).
+        """
         obs = self._preprocess(obs)
-        return tuple(
-            q_net(th.cat([extractor(obs), actions], dim=1))
-            for extractor, q_net in zip(self.features_extractors, self.q_networks, strict=True)
+        return self._outputs(
+            tuple(
+                q_net(th.cat([extractor(obs), actions], dim=1))
+                for extractor, q_net in zip(self.features_extractors, self.q_networks, strict=True)
+            )
         )
 
     def all_q_forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
@@ -97,7 +136,7 @@ class ContextCritic(ContinuousCritic):
 
         :param obs: Observation.
         :param actions: Actions, typically the actor's.
-        :return: One (batch, 1) tensor per critic.
+        :return: One (batch, width) tensor per critic.
         """
         obs = self._preprocess(obs)
         with th.no_grad():
@@ -105,6 +144,13 @@ class ContextCritic(ContinuousCritic):
         return tuple(q_net(th.cat([feat, actions], dim=1)) for feat, q_net in zip(features, self.q_networks, strict=True))
 
     def q1_forward(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        """
+        The first critic's value with its encoder under ``no_grad`` (TD3's actor loss).
+
+        :param obs: Observation.
+        :param actions: Actions, typically the actor's.
+        :return: Shape (batch, width).
+        """
         with th.no_grad():
             features = self.features_extractors[0](self._preprocess(obs))
         return self.q_networks[0](th.cat([features, actions], dim=1))
@@ -192,44 +238,18 @@ class BatchedContextCritic(ContextCritic):
     does per FLOP (the layers are already large enough for the matmul kernels); it saves operator
     calls, which weigh more with more threads, each call being a parallel region.
 
-    :param observation_space: Observation space.
-    :param action_space: Action space.
-    :param net_arch: Hidden layer sizes of each Q head.
-    :param features_extractors: One ``ContextTransformerExtractor`` per Q-value; their parameters are
-        stacked and the modules dropped.
-    :param features_dim: Output size of each features extractor.
-    :param activation_fn: Activation function of the heads (without parameters).
-    :param normalize_images: Whether to divide image observations by 255.
-    :param n_critics: Number of Q-values.
-    :param share_features_extractor: Must be False: each Q has its own encoder, none is the actor's.
+    Its arguments are ``ContextCritic``'s (the extractors must be ``ContextTransformerExtractor``, and the
+    heads' activations without parameters); it takes the modules ``ContextCritic`` builds and stacks them.
     """
 
-    def __init__(
-        self,
-        observation_space: spaces.Space,
-        action_space: spaces.Box,
-        net_arch: list[int],
-        features_extractors: list[BaseFeaturesExtractor],
-        features_dim: int,
-        activation_fn: type[nn.Module] = nn.ReLU,
-        normalize_images: bool = True,
-        n_critics: int = 2,
-        share_features_extractor: bool = False,
-    ) -> None:
-        super().__init__(
-            observation_space,
-            action_space,
-            net_arch,
-            features_extractors,
-            features_dim,
-            activation_fn=activation_fn,
-            normalize_images=normalize_images,
-            n_critics=n_critics,
-            share_features_extractor=share_features_extractor,
-        )
+    def _finish_layout(self) -> None:
+        n_critics = self.n_critics
         extractor = self.features_extractors[0]
         if not isinstance(extractor, ContextTransformerExtractor):
-            raise TypeError(f"BatchedContextCritic stacks ContextTransformerExtractor encoders, got {type(extractor)}.")
+            raise TypeError(
+                f"BatchedContextCritic stacks ContextTransformerExtractor encoders, got {type(extractor)}; "
+                "pass batched_critics=False to the policy for other extractors."
+            )
         self.concat_last_step = extractor.concat_last_step
         # Stacked modules of the same sizes, on the meta device: no memory, no random draws; the
         # per-critic parameters are then moved in (load_state_dict with assign=True).
@@ -370,10 +390,10 @@ class BatchedContextCritic(ContextCritic):
                 x = layer(x)
         return x
 
-    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> Any:
         every = slice(None)
         encoded, last_step = self._encode(obs, every)
-        return tuple(self._q_values(encoded, last_step, actions, every, frozen=False).unbind(0))
+        return self._outputs(self._q_values(encoded, last_step, actions, every, frozen=False).unbind(0))
 
     def all_q_forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         """
@@ -395,7 +415,100 @@ class BatchedContextCritic(ContextCritic):
         return self._q_values(encoded, last_step, actions, first, frozen=True)[0]
 
 
-class TransformerTD3Policy(TD3Policy):
+class ContextPolicyMixin(BasePolicy):
+    """
+    What the context window changes in an SB3 actor-critic policy, written once for TD3, SAC and TQC.
+
+    SB3's ``TD3Policy``, ``SACPolicy`` and sb3-contrib's ``TQCPolicy`` build their actor (and actor
+    target) in ``_build`` through ``make_features_extractor``, so setting ``features_extractor_class``
+    gives every actor its own ``ContextTransformerExtractor`` with no change to the actor classes.
+    Their critics are the part that differs (one extractor for all Q-networks upstream): this mixin,
+    placed before the upstream policy in the bases, replaces ``make_critic`` with one that builds a
+    ``ContextCritic`` with an encoder per Q-network, and adds the settings to what is saved. The
+    upstream ``__init__`` signatures differ (gSDE, quantiles), so each concrete policy keeps its own
+    ``__init__`` and hands its context arguments to ``_context_arguments``.
+    """
+
+    settings: TransformerSettings
+    batched_critics: bool
+    critic_kwargs: dict[str, Any]
+
+    def _context_arguments(
+        self,
+        observation_space: spaces.Space,
+        optimizer_class: type[th.optim.Optimizer],
+        optimizer_kwargs: dict[str, Any] | None,
+        share_features_extractor: bool,
+        batched_critics: bool,
+        transformer: dict[str, Any],
+    ) -> dict[str, Any]:
+        """
+        Check the context arguments, record them, and return the upstream policy's keyword arguments they set.
+
+        Runs before ``nn.Module.__init__`` (plain attributes only).
+
+        :param observation_space: The policy's observation space (a goal-env Dict, windowed or not).
+        :param optimizer_class: The optimizer class.
+        :param optimizer_kwargs: The optimizer's keyword arguments.
+        :param share_features_extractor: Must be False.
+        :param batched_critics: Stack the critics (``BatchedContextCritic``) or not (``ContextCritic``).
+        :param transformer: The transformer settings by name (``TransformerSettings``' fields).
+        :return: ``features_extractor_class``, ``features_extractor_kwargs``, ``optimizer_kwargs``,
+            ``share_features_extractor`` for the upstream ``__init__``.
+        """
+        name = type(self).__name__
+        check_goal_space(observation_space, what=f"{name}'s observation space")
+        if share_features_extractor:
+            raise ValueError(
+                f"{name} does not share encoders: the actor and each critic have their own "
+                "(CONTHER, section II-C); pass share_features_extractor=False."
+            )
+        self.settings = TransformerSettings.from_kwargs(transformer, what=name)
+        self.batched_critics = batched_critics
+        if optimizer_class is th.optim.Adam and not {"fused", "foreach"} & set(optimizer_kwargs or {}):
+            # One fused kernel for all parameters instead of Adam's per-tensor Python loop: the same
+            # update to float rounding, about 9 % of a CONTHER gradient step saved on 2 CPU cores.
+            optimizer_kwargs = {**(optimizer_kwargs or {}), "fused": True}
+        return dict(
+            features_extractor_class=ContextTransformerExtractor,
+            features_extractor_kwargs=dict(settings=self.settings),
+            optimizer_kwargs=optimizer_kwargs,
+            share_features_extractor=False,
+        )
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        # The extractor is fixed; its settings are recorded as the policy's own (flat) arguments.
+        data.pop("features_extractor_class", None)
+        data.pop("features_extractor_kwargs", None)
+        data.update(self.settings.as_kwargs(), batched_critics=self.batched_critics)
+        return data
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)  # type: ignore[misc]  # the upstream policy's, next in the bases
+        critic = self.critic  # type: ignore[has-type]
+        if isinstance(critic, BatchedContextCritic):
+            # Saved optimizer states of the per-critic layout load into the stacked one.
+            critic.optimizer.register_load_state_dict_pre_hook(critic.load_plain_optimizer_state)
+
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> ContextCritic:
+        """
+        A critic with an encoder of its own per Q-network (and the upstream policy's critic arguments).
+
+        :param features_extractor: Must be None: no encoder is shared.
+        :return: A ``BatchedContextCritic`` (``batched_critics=True``) or a ``ContextCritic``.
+        """
+        if features_extractor is not None:
+            raise ValueError(f"{type(self).__name__}'s critic builds its own encoders; it takes no shared features extractor.")
+        critic_kwargs: dict[str, Any] = dict(self.critic_kwargs)
+        extractors = [self.make_features_extractor() for _ in range(int(critic_kwargs["n_critics"]))]
+        critic_kwargs.update(features_extractors=extractors, features_dim=extractors[0].features_dim)
+        critic_class = BatchedContextCritic if self.batched_critics else ContextCritic
+        return critic_class(**critic_kwargs).to(self.device)
+
+
+# ContextCritic is not a ContinuousCritic (it has an encoder per network): make_critic returns another type.
+class TransformerTD3Policy(ContextPolicyMixin, TD3Policy):  # type: ignore[misc]
     """
     Context Transformer policy for TD3 and CONTHER (CONTHER, section II-C).
 
@@ -414,13 +527,6 @@ class TransformerTD3Policy(TD3Policy):
     :param net_arch: Hidden layer sizes of the heads, a list or ``dict(pi=[...], qf=[...])``; the paper's
         heads have depth three, hence ``[256, 256, 256]`` by default.
     :param activation_fn: Activation function of the heads.
-    :param d_model: Width of the transformer's residual stream.
-    :param n_heads: Number of attention heads.
-    :param n_layers: Number of TrXL-I blocks per encoder.
-    :param ff_dim: Hidden width of each block's feed-forward sub-layer.
-    :param gated: Use GTrXL's GRU gates instead of TrXL-I's residual adds.
-    :param gate_bias: Initial update-gate bias of the GRU gates (GTrXL uses 2).
-    :param concat_last_step: Append the raw last-step (observation, desired_goal) to the encoding (v1).
     :param normalize_images: Whether to divide image observations by 255 (unused: goal spaces are vectors).
     :param optimizer_class: The optimizer to use, ``th.optim.Adam`` by default.
     :param optimizer_kwargs: Additional keyword arguments, excluding the learning rate, for the optimizer.
@@ -432,10 +538,13 @@ class TransformerTD3Policy(TD3Policy):
         (``ContextCritic``). The same model from the same seed and the same updates to float rounding;
         the batched one also reads the critic frozen in the actor loss, and its step is about 7 % shorter
         (``benchmarks/update.py --compare-plain``, 1 thread).
+    :param transformer: The transformer's settings by name, ``sb3_conther.TransformerSettings``' fields:
+        ``d_model`` (64), ``n_heads`` (2), ``n_layers`` (1), ``ff_dim`` (128), ``gated`` (False),
+        ``gate_bias`` (2.0), ``concat_last_step`` (True: v1; False: v0).
     """
 
-    critic: ContextCritic
-    critic_target: ContextCritic
+    critic: ContextCritic  # type: ignore[assignment]
+    critic_target: ContextCritic  # type: ignore[assignment]
 
     def __init__(
         self,
@@ -444,86 +553,42 @@ class TransformerTD3Policy(TD3Policy):
         lr_schedule: Schedule,
         net_arch: list[int] | dict[str, list[int]] | None = None,
         activation_fn: type[nn.Module] = nn.ReLU,
-        d_model: int = 64,
-        n_heads: int = 2,
-        n_layers: int = 1,
-        ff_dim: int = 128,
-        gated: bool = False,
-        gate_bias: float = 2.0,
-        concat_last_step: bool = True,
         normalize_images: bool = True,
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
         n_critics: int = 2,
         share_features_extractor: bool = False,
         batched_critics: bool = True,
+        **transformer: Any,
     ) -> None:
-        check_goal_space(observation_space, what="TransformerTD3Policy's observation space")
-        if share_features_extractor:
-            raise ValueError(
-                "TransformerTD3Policy does not share encoders: the actor and each critic have their own "
-                "(CONTHER, section II-C); pass share_features_extractor=False."
-            )
-        if optimizer_class is th.optim.Adam and not {"fused", "foreach"} & set(optimizer_kwargs or {}):
-            # One fused kernel for all parameters instead of Adam's per-tensor Python loop: the same
-            # update to float rounding, about 9 % of a CONTHER gradient step saved on 2 CPU cores.
-            optimizer_kwargs = {**(optimizer_kwargs or {}), "fused": True}
-        self.transformer_kwargs: dict[str, Any] = dict(
-            d_model=d_model,
-            n_heads=n_heads,
-            n_layers=n_layers,
-            ff_dim=ff_dim,
-            gated=gated,
-            gate_bias=gate_bias,
-            concat_last_step=concat_last_step,
+        context = self._context_arguments(
+            observation_space, optimizer_class, optimizer_kwargs, share_features_extractor, batched_critics, transformer
         )
-        self.batched_critics = batched_critics
         super().__init__(
             observation_space,
             action_space,
             lr_schedule,
             net_arch=[256, 256, 256] if net_arch is None else net_arch,
             activation_fn=activation_fn,
-            features_extractor_class=ContextTransformerExtractor,
-            features_extractor_kwargs=dict(self.transformer_kwargs),
             normalize_images=normalize_images,
             optimizer_class=optimizer_class,
-            optimizer_kwargs=optimizer_kwargs,
             n_critics=n_critics,
-            share_features_extractor=False,
+            **context,
         )
-
-    def _get_constructor_parameters(self) -> dict[str, Any]:
-        data = super()._get_constructor_parameters()
-        # The extractor is fixed; its arguments are the policy's own.
-        del data["features_extractor_class"], data["features_extractor_kwargs"]
-        data.update(self.transformer_kwargs, batched_critics=self.batched_critics)
-        return data
-
-    def _build(self, lr_schedule: Schedule) -> None:
-        super()._build(lr_schedule)
-        if isinstance(self.critic, BatchedContextCritic):
-            # Saved optimizer states of the per-critic layout load into the stacked one.
-            self.critic.optimizer.register_load_state_dict_pre_hook(self.critic.load_plain_optimizer_state)
-
-    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> ContextCritic:
-        if features_extractor is not None:
-            raise ValueError("TransformerTD3Policy's critic builds its own encoders; it takes no shared features extractor.")
-        n_critics = int(self.critic_kwargs["n_critics"])  # type: ignore[call-overload]
-        extractors = [self.make_features_extractor() for _ in range(n_critics)]
-        critic_kwargs: dict[str, Any] = dict(self.critic_kwargs)
-        critic_kwargs.update(features_extractors=extractors, features_dim=extractors[0].features_dim)
-        critic_class = BatchedContextCritic if self.batched_critics else ContextCritic
-        return critic_class(**critic_kwargs).to(self.device)
 
 
 def register_policy_aliases() -> None:
     """
-    Make ``"ContextTransformerPolicy"`` name ``TransformerTD3Policy`` for SB3's TD3 and DDPG.
+    Make ``"ContextTransformerPolicy"`` name the context policy of SB3's TD3, DDPG and SAC and sb3-contrib's TQC.
 
     Called when ``sb3_conther`` is imported; ``CONTHER`` carries the alias in its own ``policy_aliases``.
     """
-    from stable_baselines3 import DDPG, TD3
+    from sb3_contrib import TQC
+    from stable_baselines3 import DDPG, SAC, TD3
+
+    from sb3_conther.sac_policies import TransformerSACPolicy, TransformerTQCPolicy
 
     for algo in (TD3, DDPG):
         algo.policy_aliases[POLICY_ALIAS] = TransformerTD3Policy
+    SAC.policy_aliases[POLICY_ALIAS] = TransformerSACPolicy
+    TQC.policy_aliases[POLICY_ALIAS] = TransformerTQCPolicy

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from dataclasses import dataclass
+from typing import Any
 
 import torch as th
 from gymnasium import spaces
@@ -11,6 +14,68 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_conther.wrappers import check_goal_space
+
+
+@dataclass(frozen=True)
+class TransformerSettings:
+    """
+    The context Transformer's settings, declared once for every module that reads them.
+
+    ``TrXLIBlock``, ``TrXLIEncoder``, their stacked forms, ``ContextTransformerExtractor``, the
+    critics and the policies all take this object; the policies build it from their flat keyword
+    arguments (``policy_kwargs=dict(d_model=64, concat_last_step=False)``, as RL Zoo's YAML writes them),
+    so that a setting has one name, one default and one check.
+
+    :param d_model: Width of the residual stream (token embedding size).
+    :param n_heads: Number of attention heads; must divide ``d_model``.
+    :param n_layers: Number of TrXL-I blocks per encoder.
+    :param ff_dim: Hidden width of each block's feed-forward sub-layer.
+    :param gated: Use GTrXL's GRU gates instead of TrXL-I's residual adds.
+    :param gate_bias: Initial update-gate bias of the GRU gates (GTrXL uses 2).
+    :param concat_last_step: Append the raw last-step (observation, desired_goal) token to the encoding
+        (CONTHER-v1; False is v0). Read by the extractor and the critics, not by the encoder.
+    """
+
+    d_model: int = 64
+    n_heads: int = 2
+    n_layers: int = 1
+    ff_dim: int = 128
+    gated: bool = False
+    gate_bias: float = 2.0
+    concat_last_step: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("d_model", "n_heads", "n_layers", "ff_dim"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"The transformer setting {name} must be a positive int, got {value!r}.")
+        if self.d_model % self.n_heads != 0:
+            raise ValueError(
+                f"d_model ({self.d_model}) must be a multiple of n_heads ({self.n_heads}): each head reads "
+                f"d_model / n_heads features; change one of them."
+            )
+
+    @classmethod
+    def from_kwargs(cls, kwargs: dict[str, Any], what: str) -> TransformerSettings:
+        """
+        The settings named in ``kwargs`` (the others at their defaults), with unknown names refused.
+
+        :param kwargs: Setting name to value, typically a policy's extra keyword arguments.
+        :param what: The receiver, named in the error message.
+        :return: The settings.
+        """
+        names = [field.name for field in dataclasses.fields(cls)]
+        unknown = sorted(set(kwargs) - set(names))
+        if unknown:
+            raise TypeError(
+                f"{what} got unknown argument(s) {unknown}; the transformer settings are {names} "
+                "(sb3_conther.TransformerSettings)."
+            )
+        return cls(**kwargs)
+
+    def as_kwargs(self) -> dict[str, Any]:
+        """The settings as keyword arguments, the inverse of ``from_kwargs`` (what a saved policy records)."""
+        return dataclasses.asdict(self)
 
 
 def one_query_attention(q: th.Tensor, k: th.Tensor, v: th.Tensor, n_heads: int) -> th.Tensor:
@@ -115,17 +180,13 @@ class TrXLIBlock(nn.Module):
     the two adds become GTrXL's GRU gates. No dropout: TD3's target networks run in eval mode and the
     online ones in train mode, so dropout would make them disagree.
 
-    :param d_model: Width of the residual stream (token embedding size).
-    :param n_heads: Number of attention heads; must divide ``d_model``.
-    :param ff_dim: Hidden width of the position-wise feed-forward sub-layer.
-    :param gated: Use GTrXL's GRU gate instead of the residual add.
-    :param gate_bias: Initial update-gate bias of the GRU gates (GTrXL uses 2).
+    :param settings: Sizes and gating (``d_model``, ``n_heads``, ``ff_dim``, ``gated``, ``gate_bias``).
     """
 
-    def __init__(self, d_model: int, n_heads: int, ff_dim: int, gated: bool = False, gate_bias: float = 2.0) -> None:
+    def __init__(self, settings: TransformerSettings) -> None:
         super().__init__()
-        if d_model % n_heads != 0:
-            raise ValueError(f"d_model ({d_model}) must be a multiple of n_heads ({n_heads}).")
+        d_model, n_heads, ff_dim = settings.d_model, settings.n_heads, settings.ff_dim
+        gated, gate_bias = settings.gated, settings.gate_bias
         self.d_model = d_model
         self.n_heads = n_heads
         self.head_dim = d_model // n_heads
@@ -178,34 +239,19 @@ class TrXLIEncoder(nn.Module):
 
     :param token_dim: Size of one input token (one step of the window).
     :param window_len: Number of tokens (K+1).
-    :param d_model: Width of the residual stream.
-    :param n_heads: Number of attention heads.
-    :param n_layers: Number of TrXL-I blocks.
-    :param ff_dim: Hidden width of each block's feed-forward sub-layer.
-    :param gated: Use GTrXL's GRU gates instead of residual adds.
-    :param gate_bias: Initial update-gate bias of the GRU gates.
+    :param settings: Sizes, depth (``n_layers`` blocks) and gating; ``concat_last_step`` is not read here.
     """
 
-    def __init__(
-        self,
-        token_dim: int,
-        window_len: int,
-        d_model: int = 64,
-        n_heads: int = 2,
-        n_layers: int = 1,
-        ff_dim: int = 128,
-        gated: bool = False,
-        gate_bias: float = 2.0,
-    ) -> None:
+    def __init__(self, token_dim: int, window_len: int, settings: TransformerSettings | None = None) -> None:
         super().__init__()
-        if n_layers < 1:
-            raise ValueError(f"n_layers must be >= 1, got {n_layers}.")
+        settings = TransformerSettings() if settings is None else settings
+        self.settings = settings
         self.window_len = window_len
-        self.d_model = d_model
-        self.token_proj = nn.Linear(token_dim, d_model)
-        self.pos_embedding = nn.Parameter(th.zeros(window_len, d_model))
+        self.d_model = settings.d_model
+        self.token_proj = nn.Linear(token_dim, settings.d_model)
+        self.pos_embedding = nn.Parameter(th.zeros(window_len, settings.d_model))
         nn.init.normal_(self.pos_embedding, std=0.02)
-        self.blocks = nn.ModuleList(TrXLIBlock(d_model, n_heads, ff_dim, gated, gate_bias) for _ in range(n_layers))
+        self.blocks = nn.ModuleList(TrXLIBlock(settings) for _ in range(settings.n_layers))
 
     def forward(self, tokens: th.Tensor) -> th.Tensor:
         """
@@ -219,7 +265,7 @@ class TrXLIEncoder(nn.Module):
         return x[:, -1]
 
 
-def window_shape(observation_space: spaces.Space, what: str = "TransformerTD3Policy") -> tuple[int, int, int]:
+def window_shape(observation_space: spaces.Space, what: str = "ContextTransformerExtractor") -> tuple[int, int, int]:
     """
     Read (window_len, obs_dim, goal_dim) from a goal-env Dict space, windowed or not.
 
@@ -272,33 +318,19 @@ class ContextTransformerExtractor(BaseFeaturesExtractor):
 
     :param observation_space: Goal-env Dict space; windowed by ``ContextWindowWrapper`` or not
         (a window of one).
-    :param d_model: Width of the residual stream.
-    :param n_heads: Number of attention heads.
-    :param n_layers: Number of TrXL-I blocks.
-    :param ff_dim: Hidden width of each block's feed-forward sub-layer.
-    :param gated: Use GTrXL's GRU gates (bias ``gate_bias``) instead of residual adds.
-    :param gate_bias: Initial update-gate bias of the GRU gates.
-    :param concat_last_step: Append the raw last-step (observation, desired_goal) vector (v1).
+    :param settings: The transformer's settings (sizes, gating, ``concat_last_step`` for v1).
     """
 
-    def __init__(
-        self,
-        observation_space: spaces.Dict,
-        d_model: int = 64,
-        n_heads: int = 2,
-        n_layers: int = 1,
-        ff_dim: int = 128,
-        gated: bool = False,
-        gate_bias: float = 2.0,
-        concat_last_step: bool = True,
-    ) -> None:
+    def __init__(self, observation_space: spaces.Dict, settings: TransformerSettings | None = None) -> None:
+        settings = TransformerSettings() if settings is None else settings
         window_len, obs_dim, goal_dim = window_shape(observation_space)
         token_dim = obs_dim + goal_dim
-        super().__init__(observation_space, features_dim=d_model + (token_dim if concat_last_step else 0))
+        super().__init__(observation_space, features_dim=settings.d_model + (token_dim if settings.concat_last_step else 0))
+        self.settings = settings
         self.window_len = window_len
         self.token_dim = token_dim
-        self.concat_last_step = concat_last_step
-        self.encoder = TrXLIEncoder(token_dim, window_len, d_model, n_heads, n_layers, ff_dim, gated, gate_bias)
+        self.concat_last_step = settings.concat_last_step
+        self.encoder = TrXLIEncoder(token_dim, window_len, settings)
 
     def tokens(self, observations: dict[str, th.Tensor]) -> th.Tensor:
         """
@@ -432,19 +464,13 @@ class StackedTrXLIBlock(nn.Module):
     ``n_stack`` independent ``TrXLIBlock``: the same computation on (n_stack, batch, length, d_model).
 
     :param n_stack: Number of copies.
-    :param d_model: Width of the residual stream.
-    :param n_heads: Number of attention heads; must divide ``d_model``.
-    :param ff_dim: Hidden width of the feed-forward sub-layer.
-    :param gated: Use GTrXL's GRU gate instead of the residual add.
-    :param gate_bias: Initial update-gate bias of the GRU gates.
+    :param settings: Sizes and gating, as for ``TrXLIBlock``.
     """
 
-    def __init__(
-        self, n_stack: int, d_model: int, n_heads: int, ff_dim: int, gated: bool = False, gate_bias: float = 2.0
-    ) -> None:
+    def __init__(self, n_stack: int, settings: TransformerSettings) -> None:
         super().__init__()
-        if d_model % n_heads != 0:
-            raise ValueError(f"d_model ({d_model}) must be a multiple of n_heads ({n_heads}).")
+        d_model, n_heads, ff_dim = settings.d_model, settings.n_heads, settings.ff_dim
+        gated, gate_bias = settings.gated, settings.gate_bias
         self.d_model = d_model
         self.n_heads = n_heads
         self.norm_attn = StackedLayerNorm(n_stack, d_model)
@@ -490,37 +516,19 @@ class StackedTrXLIEncoder(nn.Module):
     :param n_stack: Number of copies.
     :param token_dim: Size of one input token.
     :param window_len: Number of tokens (K+1).
-    :param d_model: Width of the residual stream.
-    :param n_heads: Number of attention heads.
-    :param n_layers: Number of TrXL-I blocks.
-    :param ff_dim: Hidden width of each block's feed-forward sub-layer.
-    :param gated: Use GTrXL's GRU gates instead of residual adds.
-    :param gate_bias: Initial update-gate bias of the GRU gates.
+    :param settings: Sizes, depth and gating, as for ``TrXLIEncoder``.
     """
 
-    def __init__(
-        self,
-        n_stack: int,
-        token_dim: int,
-        window_len: int,
-        d_model: int = 64,
-        n_heads: int = 2,
-        n_layers: int = 1,
-        ff_dim: int = 128,
-        gated: bool = False,
-        gate_bias: float = 2.0,
-    ) -> None:
+    def __init__(self, n_stack: int, token_dim: int, window_len: int, settings: TransformerSettings | None = None) -> None:
         super().__init__()
-        if n_layers < 1:
-            raise ValueError(f"n_layers must be >= 1, got {n_layers}.")
+        settings = TransformerSettings() if settings is None else settings
+        self.settings = settings
         self.window_len = window_len
-        self.d_model = d_model
-        self.token_proj = StackedLinear(n_stack, token_dim, d_model)
-        self.pos_embedding = nn.Parameter(th.zeros(n_stack, window_len, d_model))
+        self.d_model = settings.d_model
+        self.token_proj = StackedLinear(n_stack, token_dim, settings.d_model)
+        self.pos_embedding = nn.Parameter(th.zeros(n_stack, window_len, settings.d_model))
         nn.init.normal_(self.pos_embedding, std=0.02)
-        self.blocks = nn.ModuleList(
-            StackedTrXLIBlock(n_stack, d_model, n_heads, ff_dim, gated, gate_bias) for _ in range(n_layers)
-        )
+        self.blocks = nn.ModuleList(StackedTrXLIBlock(n_stack, settings) for _ in range(settings.n_layers))
 
     @classmethod
     def like(cls, encoder: TrXLIEncoder, n_stack: int) -> StackedTrXLIEncoder:
@@ -531,20 +539,7 @@ class StackedTrXLIEncoder(nn.Module):
         :param n_stack: Number of copies.
         :return: The stacked encoder.
         """
-        block = encoder.blocks[0]
-        assert isinstance(block, TrXLIBlock)
-        ff_in = block.ff[0]
-        assert isinstance(ff_in, nn.Linear)
-        return cls(
-            n_stack,
-            encoder.token_proj.in_features,
-            encoder.window_len,
-            encoder.d_model,
-            block.n_heads,
-            len(encoder.blocks),
-            ff_in.out_features,
-            gated=block.gate_attn is not None,
-        )
+        return cls(n_stack, encoder.token_proj.in_features, encoder.window_len, encoder.settings)
 
     def forward(self, tokens: th.Tensor) -> th.Tensor:
         """

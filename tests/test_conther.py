@@ -134,7 +134,7 @@ from tests.goal_envs import HiddenVelocityPointEnv
 model = CONTHER.load({str(tmp_path / "model.zip")!r}, env=ContextWindowWrapper(HiddenVelocityPointEnv(), 3), device="cpu")
 assert (model.action_l2, model.actor_q, model.target_update) == (0.25, "q1", "delayed")
 assert model.replay_buffer_class is ContextHerReplayBuffer
-assert model.critic.n_critics == 3 and model.policy.transformer_kwargs["gated"]
+assert model.critic.n_critics == 3 and model.policy.settings.gated
 obs = dict(np.load({str(tmp_path / "obs.npz")!r}))
 np.save({str(tmp_path / "actions.npy")!r}, model.predict(obs, deterministic=True)[0])
 """

@@ -23,7 +23,7 @@ from sb3_conther.policies import (
     stack_critic_state,
     unstack_critic_state,
 )
-from sb3_conther.torch_layers import StackedLinear, StackedTrXLIEncoder, TrXLIEncoder
+from sb3_conther.torch_layers import StackedLinear, StackedTrXLIEncoder, TransformerSettings, TrXLIEncoder
 from sb3_conther.wrappers import ContextWindowWrapper
 from tests.goal_envs import HiddenVelocityPointEnv
 
@@ -227,9 +227,8 @@ def test_stacked_linear_draws_as_separate_linears() -> None:
 @pytest.mark.parametrize("n_layers", [1, 2])
 def test_stacked_encoder_is_each_encoder(gated: bool, n_layers: int) -> None:
     th.manual_seed(0)
-    encoders = [
-        TrXLIEncoder(4, 5, d_model=16, n_heads=4, n_layers=n_layers, ff_dim=24, gated=gated).double() for _ in range(3)
-    ]
+    settings = TransformerSettings(d_model=16, n_heads=4, n_layers=n_layers, ff_dim=24, gated=gated)
+    encoders = [TrXLIEncoder(4, 5, settings).double() for _ in range(3)]
     stacked = StackedTrXLIEncoder.like(encoders[0], 3).double()
     states = [encoder.state_dict() for encoder in encoders]
     stacked.load_state_dict({name: th.stack([state[name] for state in states]) for name in states[0]})

@@ -14,7 +14,7 @@ from stable_baselines3 import DDPG, TD3
 from torch.nn import functional as F
 
 from sb3_conther.policies import BatchedContextCritic, ContextCritic, TransformerTD3Policy, register_policy_aliases
-from sb3_conther.torch_layers import ContextTransformerExtractor, GRUGate, TrXLIBlock, TrXLIEncoder
+from sb3_conther.torch_layers import ContextTransformerExtractor, GRUGate, TransformerSettings, TrXLIBlock, TrXLIEncoder
 from sb3_conther.wrappers import ContextWindowWrapper
 from tests.goal_envs import HiddenVelocityPointEnv
 
@@ -197,7 +197,8 @@ def reference_encoder(encoder: TrXLIEncoder, tokens: th.Tensor) -> th.Tensor:
 @pytest.mark.parametrize(("n_heads", "n_layers", "window"), [(1, 1, 7), (2, 2, 7), (4, 3, 5), (2, 2, 1)])
 def test_last_token_fast_path_equals_full_reference(gated: bool, n_heads: int, n_layers: int, window: int) -> None:
     th.manual_seed(0)
-    encoder = TrXLIEncoder(TOKEN_DIM, window, d_model=16, n_heads=n_heads, n_layers=n_layers, ff_dim=24, gated=gated).double()
+    settings = TransformerSettings(d_model=16, n_heads=n_heads, n_layers=n_layers, ff_dim=24, gated=gated)
+    encoder = TrXLIEncoder(TOKEN_DIM, window, settings).double()
     if gated:  # bias 0 so that the gates mix strongly and any mistake shows
         for block in encoder.blocks:
             for gate in (block.gate_attn, block.gate_ff):
