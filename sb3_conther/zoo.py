@@ -21,6 +21,7 @@ from sb3_conther.buffers import ContextHerReplayBuffer, GoalStrategy
 from sb3_conther.callbacks import EpochEvalCallback
 from sb3_conther.conther import CONTHER
 from sb3_conther.policies import TransformerTD3Policy
+from sb3_conther.sac_policies import TransformerSACPolicy, TransformerTQCPolicy
 from sb3_conther.wrappers import ContextWindowWrapper
 
 #: Names YAML strings may use (``replay_buffer_class: ContextHerReplayBuffer``, ...).
@@ -28,6 +29,8 @@ YAML_NAMES: dict[str, Any] = {
     "ContextHerReplayBuffer": ContextHerReplayBuffer,
     "ContextWindowWrapper": ContextWindowWrapper,
     "TransformerTD3Policy": TransformerTD3Policy,
+    "TransformerSACPolicy": TransformerSACPolicy,
+    "TransformerTQCPolicy": TransformerTQCPolicy,
     "EpochEvalCallback": EpochEvalCallback,
     "GoalStrategy": GoalStrategy,
     "CONTHER": CONTHER,
@@ -183,8 +186,10 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
     def _uses_context(self) -> bool:
         base = self._hyperparams
         policy = base.get("policy", "")
-        return self.algo in ("conther", "td3") and (
-            policy in ("ContextTransformerPolicy", TransformerTD3Policy)
+        # SAC and TQC share the sampled settings (gamma, learning rate, batch, tau, heads, transformer,
+        # window, relabelling); their entropy coefficient stays the YAML's (auto).
+        return self.algo in ("conther", "td3", "sac", "tqc") and (
+            policy in ("ContextTransformerPolicy", TransformerTD3Policy, TransformerSACPolicy, TransformerTQCPolicy)
             or base.get("replay_buffer_class") is ContextHerReplayBuffer
         )
 

@@ -42,8 +42,9 @@ def test_yaml_files_resolve() -> None:
     from rl_zoo3.utils import get_callback_list, get_wrapper_class
 
     register()
-    assert sorted(p.stem for p in HYPERPARAMS.glob("*.yml")) == sorted(VARIANTS)
-    for path in HYPERPARAMS.glob("*.yml"):
+    # The variants' files; sac_context.yml and tqc_context.yml are checked in tests/test_sac_tqc.py.
+    assert {p.stem for p in HYPERPARAMS.glob("*.yml")} - {"sac_context", "tqc_context"} == set(VARIANTS)
+    for path in (HYPERPARAMS / f"{name}.yml" for name in VARIANTS):
         with open(path) as file:
             config = yaml.load(file, Loader=yaml.UnsafeLoader)
         assert set(config) == set(TASKS), path.name
