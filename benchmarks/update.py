@@ -1,6 +1,7 @@
 """
 Time per gradient step: CONTHER-v1 (ContextTransformerPolicy) against TD3 with an MLP, on the same data,
-and both against the arithmetic floor of the machine.
+and both against the arithmetic floor of the machine; with ``--algos sac tqc``, SAC's and TQC's context
+steps against their own MultiInputPolicy (MLP) steps, side by side in the same run.
 
 Both models train from a replay buffer holding the same random windowed observations (UR3 reach
 sizes: observation 63, goal 3, action 6, K=6), so the figures measure the update alone: sampling,
@@ -17,6 +18,7 @@ it; the distance to it is the overhead left.
     python benchmarks/update.py            # defaults: batch 256, 2 threads
     python benchmarks/update.py --threads 1 --compare-plain
     python benchmarks/update.py --d-model 128 --n-layers 2
+    python benchmarks/update.py --algos td3 sac tqc   # "x base": each context step over its algorithm's MLP step
 """
 
 from __future__ import annotations
@@ -29,12 +31,14 @@ import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3 import TD3
+from sb3_contrib import TQC
+from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from torch.utils.flop_counter import FlopCounterMode
 
+import sb3_conther  # noqa: F401  (registers "ContextTransformerPolicy" for SAC and TQC)
 from sb3_conther.conther import CONTHER
 
 
@@ -122,6 +126,13 @@ def main() -> None:
     parser.add_argument(
         "--compare-plain", action="store_true", help="also time CONTHER with per-critic modules (batched_critics=False)"
     )
+    parser.add_argument(
+        "--algos",
+        nargs="+",
+        choices=("td3", "sac", "tqc"),
+        default=["td3"],
+        help="td3: TD3 MLP and CONTHER-v1; sac, tqc: the algorithm with MultiInputPolicy and with the context policy",
+    )
     args = parser.parse_args()
 
     th.set_num_threads(args.threads)
@@ -131,15 +142,29 @@ def main() -> None:
     if args.gated:
         policy_kwargs["gated"] = True
     common: dict[str, Any] = dict(buffer_size=20_000, replay_buffer_class=DictReplayBuffer, seed=0, device="cpu")
-    td3_name, conther_name = "TD3 MultiInputPolicy [256,256,256]", "CONTHER-v1 ContextTransformerPolicy"
-    models: dict[str, OffPolicyAlgorithm] = {
-        td3_name: TD3("MultiInputPolicy", env, policy_kwargs={"net_arch": [256, 256, 256]}, **common),
-        conther_name: CONTHER("ContextTransformerPolicy", env, policy_kwargs=policy_kwargs, **common),
-    }
-    if args.compare_plain:
-        plain_kwargs = {**policy_kwargs, "batched_critics": False}
-        plain = CONTHER("ContextTransformerPolicy", env, policy_kwargs=plain_kwargs, **common)
-        models["CONTHER-v1, per-critic modules"] = plain
+    mlp = {"net_arch": [256, 256, 256]}  # the context policies' head default
+    models: dict[str, OffPolicyAlgorithm] = {}
+    #: Each model's baseline: its algorithm with MultiInputPolicy (the "x base" column).
+    base: dict[str, str] = {}
+    if "td3" in args.algos:
+        td3_name, conther_name = "TD3 MultiInputPolicy [256,256,256]", "CONTHER-v1 ContextTransformerPolicy"
+        models[td3_name] = TD3("MultiInputPolicy", env, policy_kwargs=mlp, **common)
+        models[conther_name] = CONTHER("ContextTransformerPolicy", env, policy_kwargs=policy_kwargs, **common)
+        base.update({td3_name: td3_name, conther_name: td3_name})
+        if args.compare_plain:
+            plain_kwargs = {**policy_kwargs, "batched_critics": False}
+            plain = CONTHER("ContextTransformerPolicy", env, policy_kwargs=plain_kwargs, **common)
+            models["CONTHER-v1, per-critic modules"] = plain
+            base["CONTHER-v1, per-critic modules"] = td3_name
+    for algo, algo_class in (("sac", SAC), ("tqc", TQC)):
+        if algo in args.algos:
+            mlp_name, context_name = (
+                f"{algo.upper()} MultiInputPolicy [256,256,256]",
+                f"{algo.upper()} ContextTransformerPolicy",
+            )
+            models[mlp_name] = algo_class("MultiInputPolicy", env, policy_kwargs=mlp, **common)
+            models[context_name] = algo_class("ContextTransformerPolicy", env, policy_kwargs=policy_kwargs, **common)
+            base.update({mlp_name: mlp_name, context_name: mlp_name})
     flops: dict[str, float] = {}
     for name, model in models.items():
         assert isinstance(model.replay_buffer, DictReplayBuffer)
@@ -155,15 +180,15 @@ def main() -> None:
             times[name].append(time_per_step(model, args.steps, args.batch_size))
         throughputs.append(matmul_throughput())
 
-    transformer_kwargs = getattr(models[conther_name].policy, "transformer_kwargs", {})
-    sizes = {key: transformer_kwargs.get(key) for key in ("d_model", "n_heads", "n_layers", "ff_dim")}
+    settings = next(model.policy.settings for model in models.values() if hasattr(model.policy, "settings"))
+    sizes = {key: getattr(settings, key) for key in ("d_model", "n_heads", "n_layers", "ff_dim")}
     print(f"torch {th.__version__}, {th.get_num_threads()} threads, batch {args.batch_size}, K={args.context_len}, {sizes}")
     throughput = float(np.median(throughputs))
     rounds = ", ".join(f"{t / 1e9:.1f}" for t in throughputs)
     print(f"matmul 2048x2048 fp32: median {throughput / 1e9:.1f} GFLOP/s ({rounds})")
     # Median and best round: the best is the figure least disturbed by other processes on the machine.
     medians = {name: float(np.median(values)) for name, values in times.items()}
-    columns = ("ms/step", 8), ("best", 7), ("GFLOP", 6), ("floor", 6), ("x floor", 7), ("x TD3", 6)
+    columns = ("ms/step", 8), ("best", 7), ("GFLOP", 6), ("floor", 6), ("x floor", 7), ("x base", 6)
     print(f"{'':37s} " + " ".join(f"{title:>{width}s}" for title, width in columns) + "  rounds (ms), params")
     for name, median in medians.items():
         params = sum(p.numel() for p in models[name].policy.parameters())
@@ -171,11 +196,12 @@ def main() -> None:
         floor = flops[name] / throughput
         print(
             f"{name:37s} {1e3 * median:8.2f} {1e3 * min(times[name]):7.2f} {flops[name] / 1e9:6.3f} {1e3 * floor:6.2f} "
-            f"{median / floor:6.2f}x {median / medians[td3_name]:5.2f}x  ({rounds}), {params}"
+            f"{median / floor:6.2f}x {median / medians[base[name]]:5.2f}x  ({rounds}), {params}"
         )
     print(
         "floor: matmul FLOPs per step (torch's count, mean over a policy_delay cycle) / the matmul throughput; "
-        "x floor and x TD3: median step over the floor and over TD3's median step"
+        "x floor and x base: median step over the floor and over the median step of the same algorithm with "
+        "MultiInputPolicy (an MLP on the flattened window)"
     )
 
 
