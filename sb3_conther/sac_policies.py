@@ -34,6 +34,11 @@ class TransformerSACPolicy(ContextPolicyMixin, SACPolicy):  # type: ignore[misc]
     (``use_sde=True``) is not supported; SAC's actor loss reads the critic through ``forward``, so the
     critic's parameter gradients are computed there and discarded, as upstream.
 
+    A windowed space needs ``replay_buffer_class=ContextHerReplayBuffer``. SB3's ``HerReplayBuffer``
+    cannot relabel windows, and SAC and TQC build the buffer with no hook that shows it to the policy,
+    so with them that mistake surfaces as torch's "Tensors must have same number of dimensions" at the
+    first sample; ``CONTHER`` refuses it when the model is built.
+
     :param observation_space: Goal-env Dict space (from ``ContextWindowWrapper`` or not: a window of one).
     :param action_space: Action space.
     :param lr_schedule: Learning rate schedule (could be constant).
