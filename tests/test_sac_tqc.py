@@ -1,0 +1,282 @@
+"""The context policy for SAC and TQC: shapes, separate encoders, training, save/load, RL Zoo, errors."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import re
+import subprocess
+import sys
+from typing import Any
+
+import numpy as np
+import pytest
+import torch as th
+from sb3_contrib import TQC
+from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from sb3_conther import ContextHerReplayBuffer, ContextWindowWrapper, TransformerSACPolicy, TransformerTQCPolicy
+from sb3_conther.policies import BatchedContextCritic, ContextCritic
+from sb3_conther.torch_layers import ContextTransformerExtractor
+from tests.goal_envs import HiddenVelocityPointEnv
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+SMALL: dict[str, Any] = dict(d_model=16, n_heads=2, n_layers=1, ff_dim=32, net_arch=[32, 32])
+FAST: dict[str, Any] = dict(learning_starts=50, batch_size=32, buffer_size=2_000, seed=0, device="cpu")
+ALGOS: dict[str, type[BaseAlgorithm]] = {"sac": SAC, "tqc": TQC}
+OBS_DIM, GOAL_DIM, ACTION_DIM = 2, 2, 2  # HiddenVelocityPointEnv's
+
+
+def make_env(context_len: int | None = 3) -> HiddenVelocityPointEnv | ContextWindowWrapper:
+    env = HiddenVelocityPointEnv()
+    return env if context_len is None else ContextWindowWrapper(env, context_len)
+
+
+def make_model(algo: str, context_len: int | None = 3, policy_kwargs: dict[str, Any] | None = None, **kwargs: Any) -> Any:
+    kwargs = {"replay_buffer_class": ContextHerReplayBuffer, **FAST, **kwargs}
+    return ALGOS[algo](
+        "ContextTransformerPolicy", make_env(context_len), policy_kwargs={**SMALL, **(policy_kwargs or {})}, **kwargs
+    )
+
+
+def window_batch(context_len: int | None, size: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """Observations reached by random actions, so that windows hold real motion."""
+    env = make_env(context_len)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    rows = []
+    for _ in range(size):
+        obs, *_ = env.step(rng.uniform(-1, 1, ACTION_DIM))
+        rows.append(obs)
+    return {key: np.stack([row[key] for row in rows]) for key in rows[0]}
+
+
+def as_tensors(obs: dict[str, np.ndarray]) -> dict[str, th.Tensor]:
+    return {key: th.as_tensor(value) for key, value in obs.items()}
+
+
+def critic_rows(critic: ContextCritic) -> list[dict[str, th.Tensor]]:
+    """Each critic network's parameters, named as in ContextCritic with the index as ``*``, for either layout."""
+    if isinstance(critic, BatchedContextCritic):
+        rows = [critic.critic_parameters(j) for j in range(critic.n_critics)]
+    else:
+        rows = [
+            {
+                name: param
+                for name, param in critic.named_parameters()
+                if name.startswith((f"features_extractors.{j}.", f"qf{j}."))
+            }
+            for j in range(critic.n_critics)
+        ]
+    return [{re.sub(r"^(features_extractors\.|qf)\d+", r"\1*", name): param for name, param in row.items()} for row in rows]
+
+
+def test_aliases_name_the_context_policies() -> None:
+    assert SAC.policy_aliases["ContextTransformerPolicy"] is TransformerSACPolicy
+    assert TQC.policy_aliases["ContextTransformerPolicy"] is TransformerTQCPolicy
+
+
+@pytest.mark.parametrize("algo", list(ALGOS))
+@pytest.mark.parametrize(("context_len", "concat_last_step"), [(3, True), (3, False), (None, True), (0, False)])
+def test_shapes(algo: str, context_len: int | None, concat_last_step: bool) -> None:
+    model = make_model(algo, context_len, {"concat_last_step": concat_last_step, "n_critics": 3})
+    policy = model.policy
+    window = 1 if context_len is None else context_len + 1
+    extractor = policy.actor.features_extractor
+    assert isinstance(extractor, ContextTransformerExtractor)
+    assert extractor.window_len == window and extractor.settings == policy.settings
+    assert extractor.features_dim == 16 + (OBS_DIM + GOAL_DIM if concat_last_step else 0)
+    obs = as_tensors(window_batch(context_len, 5))
+    assert obs["observation"].shape == ((5, window, OBS_DIM) if context_len is not None else (5, OBS_DIM))
+    actions, log_prob = policy.actor.action_log_prob(obs)
+    assert actions.shape == (5, ACTION_DIM) and log_prob.shape == (5,)
+    assert actions.abs().max() < 1  # squashed
+    q = policy.critic(obs, actions)
+    if algo == "tqc":
+        assert q.shape == (5, 3, 25)  # (batch, n_critics, n_quantiles)
+        assert policy.critic.quantiles_total == 75
+    else:
+        assert len(q) == 3 and all(value.shape == (5, 1) for value in q)
+
+
+@pytest.mark.parametrize("algo", list(ALGOS))
+@pytest.mark.parametrize("batched_critics", [True, False])
+def test_every_network_has_its_own_encoder(algo: str, batched_critics: bool) -> None:
+    policy = make_model(algo, 3, {"batched_critics": batched_critics}).policy
+    critic, target = policy.critic, policy.critic_target
+    assert type(critic) is (BatchedContextCritic if batched_critics else ContextCritic)
+    for module in (critic, target):
+        assert not hasattr(module, "features_extractor")  # nothing shared, not even with the actor
+    # No tensor is shared: actor, critic and target own distinct storage.
+    pointers = [p.data_ptr() for module in (policy.actor, critic, target) for p in module.parameters()]
+    assert len(pointers) == len(set(pointers))
+    rows, target_rows = critic_rows(critic), critic_rows(target)
+    assert len(rows) == 2
+    # Distinct draws per network, the target a copy of the critic.
+    for name in rows[0]:
+        # LayerNorms start at (1, 0) in every network; every other tensor is drawn.
+        assert not th.equal(rows[0][name], rows[1][name]) or ".norm_" in name, name
+    for row, target_row in zip(rows, target_rows, strict=True):
+        for name, value in row.items():
+            th.testing.assert_close(target_row[name], value, rtol=0, atol=0)
+    assert not target.training and critic.training
+
+
+@pytest.mark.parametrize("algo", list(ALGOS))
+def test_batched_critic_is_the_plain_one(algo: str) -> None:
+    """The same seed builds the same critics in both layouts, and they give the same values."""
+    plain = make_model(algo, 3, {"batched_critics": False}).policy
+    batched = make_model(algo, 3, {"batched_critics": True}).policy
+    obs = as_tensors(window_batch(3, 8))
+    actions = th.rand(8, ACTION_DIM) * 2 - 1
+    q_plain, q_batched = plain.critic(obs, actions), batched.critic(obs, actions)
+    if algo == "tqc":
+        th.testing.assert_close(q_batched, q_plain)
+    else:
+        for a, b in zip(q_batched, q_plain, strict=True):
+            th.testing.assert_close(a, b)
+    th.testing.assert_close(batched.actor(obs, deterministic=True), plain.actor(obs, deterministic=True))
+
+
+@pytest.mark.parametrize("algo", list(ALGOS))
+def test_training_with_context_her(algo: str) -> None:
+    model = make_model(algo, 3, train_freq=(1, "episode"), gradient_steps=5, tau=0.1)
+    before = {key: value.clone() for key, value in model.policy.state_dict().items()}
+    model.learn(300)
+    buffer = model.replay_buffer
+    assert isinstance(buffer, ContextHerReplayBuffer)
+    # Ten 30-step episodes; each one that ends after learning_starts (t = 60, ..., 300) trains 5 steps.
+    assert buffer.pos == 300 and model._n_updates == 5 * 9
+    sample = buffer.sample(16)
+    assert sample.observations["observation"].shape == (16, 4, OBS_DIM)
+    assert sample.observations["desired_goal"].shape == (16, 4, GOAL_DIM)
+    after = model.policy.state_dict()
+    for prefix in ("actor.", "critic.", "critic_target."):
+        changed = [key for key in after if key.startswith(prefix) and not th.equal(after[key], before[key])]
+        assert changed, prefix
+    # Polyak: the target moved towards the critic, and is not the critic.
+    critic_keys = [key for key in after if key.startswith("critic.")]
+    assert any(not th.equal(after[key], after["critic_target." + key[len("critic.") :]]) for key in critic_keys)
+
+
+@pytest.mark.parametrize("algo", list(ALGOS))
+def test_save_and_load_in_a_fresh_process(algo: str, tmp_path: pathlib.Path) -> None:
+    model = make_model(algo, 3, {"gated": True, "concat_last_step": False, "batched_critics": False})
+    model.learn(120)
+    model.save(tmp_path / "model.zip")
+    obs = window_batch(3, 20, seed=1)
+    np.savez(tmp_path / "obs.npz", **obs)
+    actions, _ = model.predict(obs, deterministic=True)
+    module, name = ("sb3_contrib", "TQC") if algo == "tqc" else ("stable_baselines3", "SAC")
+    script = f"""
+import numpy as np
+import sb3_conther
+from {module} import {name}
+from sb3_conther.wrappers import ContextWindowWrapper
+from tests.goal_envs import HiddenVelocityPointEnv
+model = {name}.load({str(tmp_path / "model.zip")!r}, env=ContextWindowWrapper(HiddenVelocityPointEnv(), 3), device="cpu")
+policy = model.policy
+assert type(policy).__name__ == {type(model.policy).__name__!r}
+assert policy.settings.gated and not policy.settings.concat_last_step and not policy.batched_critics
+assert type(model.replay_buffer).__name__ == "ContextHerReplayBuffer"
+obs = dict(np.load({str(tmp_path / "obs.npz")!r}))
+np.save({str(tmp_path / "actions.npy")!r}, model.predict(obs, deterministic=True)[0])
+"""
+    subprocess.run([sys.executable, "-c", script], check=True, cwd=ROOT, env=ENV)
+    np.testing.assert_array_equal(np.load(tmp_path / "actions.npy"), actions)
+
+
+def test_zoo_train_then_enjoy_tqc(tmp_path: pathlib.Path) -> None:
+    def zoo(*args: str) -> str:
+        command = [sys.executable, str(ROOT / "zoo_plugin.py"), *args]
+        result = subprocess.run(command, capture_output=True, text=True, env=ENV, timeout=600, cwd=ROOT)
+        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+        return result.stdout
+
+    conf = str(ROOT / "hyperparams" / "tqc_context.yml")
+    small = ["batch_size:32", "gradient_steps:2", "policy_kwargs:dict(d_model=16, ff_dim=32, net_arch=[32, 32])"]
+    zoo(
+        "train",
+        "--algo",
+        "tqc",
+        "--env",
+        "UR3Reach-v0",
+        "--conf-file",
+        conf,
+        "-n",
+        "150",
+        "-f",
+        str(tmp_path),
+        "--seed",
+        "1",
+        "--hyperparams",
+        *small,
+    )
+    saved = tmp_path / "tqc" / "UR3Reach-v0_1" / "UR3Reach-v0.zip"
+    assert saved.is_file()
+    model = TQC.load(saved, custom_objects={"replay_buffer_class": None, "replay_buffer_kwargs": {}}, device="cpu")
+    assert isinstance(model.policy, TransformerTQCPolicy)
+    assert model.policy.settings.d_model == 16 and model.observation_space["observation"].shape[0] == 7  # K = 6
+    out = zoo("enjoy", "--algo", "tqc", "--env", "UR3Reach-v0", "-f", str(tmp_path), "-n", "60", "--no-render")
+    assert "Episode Length 50" in out and "Success rate" in out
+
+
+@pytest.mark.parametrize("algo", list(ALGOS))
+def test_clear_errors(algo: str) -> None:
+    with pytest.raises(ValueError, match="share_features_extractor=False"):
+        make_model(algo, 3, {"share_features_extractor": True})
+    with pytest.raises(ValueError, match="use_sde=False"):
+        make_model(algo, 3, use_sde=True)
+    with pytest.raises(TypeError, match=r"unknown argument\(s\) \['n_head'\].*d_model"):
+        make_model(algo, 3, {"n_head": 4})
+    with pytest.raises(ValueError, match="multiple of n_heads"):
+        make_model(algo, 3, {"d_model": 16, "n_heads": 3})
+
+
+@pytest.mark.parametrize("algo", list(ALGOS))
+def test_yaml_entries_build_models(algo: str) -> None:
+    """Every entry resolves as rl_zoo3 resolves it; each UR3 one builds a model (tiny nets) on its windowed env."""
+    import gymnasium as gym
+    import rl_zoo3.exp_manager as exp_manager
+    import yaml
+    from rl_zoo3.utils import get_callback_list, get_wrapper_class
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_conther.callbacks import EpochEvalCallback
+    from sb3_conther.zoo import register
+
+    register()
+    with open(ROOT / "hyperparams" / f"{algo}_context.yml") as file:
+        config = yaml.load(file, Loader=yaml.UnsafeLoader)
+    assert set(config) == {"UR3Reach-v0", "UR3Sinusoid-v0", "UR3Circle-v0", "UR3Spiral-v0", "FetchReach-v4"}
+    for env_id, params in config.items():
+        assert params["policy"] == "ContextTransformerPolicy" and "use_sde" not in params
+        kwargs = {
+            key: eval(params[key], vars(exp_manager))
+            for key in ("policy_kwargs", "replay_buffer_class", "replay_buffer_kwargs")
+        }
+        assert (
+            kwargs["replay_buffer_class"] is ContextHerReplayBuffer and kwargs["replay_buffer_kwargs"]["n_sampled_goal"] == 4
+        )
+        wrapper = get_wrapper_class(params)
+        assert wrapper is not None
+        if env_id.startswith("Fetch"):
+            continue  # gymnasium-robotics' Fetch models need mujoco < 3.12
+        steps = gym.spec(env_id).max_episode_steps
+        assert steps is not None and params["gamma"] == pytest.approx(1 - 1 / steps)
+        assert (params["train_freq"], params["gradient_steps"]) == ([1, "episode"], 40)
+        assert [type(c) for c in get_callback_list(params)] == [EpochEvalCallback]
+        env = wrapper(gym.make(env_id, **params.get("env_kwargs", {})))
+        assert isinstance(env, ContextWindowWrapper) and env.context_len == 6
+        model = ALGOS[algo](
+            params["policy"],
+            DummyVecEnv([lambda env=env: env]),
+            buffer_size=100,
+            ent_coef=params["ent_coef"],
+            policy_kwargs={**kwargs["policy_kwargs"], "d_model": 16, "ff_dim": 16, "net_arch": [16]},
+            replay_buffer_class=kwargs["replay_buffer_class"],
+            replay_buffer_kwargs=kwargs["replay_buffer_kwargs"],
+        )
+        assert model.policy.settings.concat_last_step
