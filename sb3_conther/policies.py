@@ -48,8 +48,8 @@ class ContextCritic(BaseModel):
     ``forward`` returns: with ``n_quantiles=None`` it is ``ContinuousCritic``'s (TD3, SAC: one value per
     head, a tuple of (batch, 1) tensors); with ``n_quantiles=N`` it is sb3-contrib TQC's ``Critic``
     (N quantiles per head, one (batch, n_critics, N) tensor, and ``quantiles_total``). It subclasses
-    neither: both build their heads around a single features extractor, which would have to be
-    deleted again (as TQC's own ``Critic(BaseModel)`` does, the heads are built here directly).
+    neither: both hold one features extractor for all heads, which a subclass would have to delete
+    again; as sb3-contrib's own ``Critic(BaseModel)`` does, the heads are built here directly.
     Modules are registered in ``ContinuousCritic``'s order (heads, then encoders), with its names
     (``qf{j}``): state dicts and optimizer states saved by sb3_conther 0.1.0 load unchanged.
 
