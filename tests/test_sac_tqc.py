@@ -223,6 +223,19 @@ def test_zoo_train_then_enjoy_tqc(tmp_path: pathlib.Path) -> None:
     assert "Episode Length 50" in out and "Success rate" in out
 
 
+def test_optuna_samples_the_context_for_tqc(tmp_path: pathlib.Path) -> None:
+    """rl_zoo3's -optimize with --algo tqc goes through the context sampler (transformer, window, relabelling)."""
+    command = [sys.executable, str(ROOT / "zoo_plugin.py"), "train", "--algo", "tqc", "--env", "UR3Reach-v0", "-optimize"]
+    command += ["-conf", str(ROOT / "hyperparams" / "tqc_context.yml"), "--n-trials", "1", "-n", "150", "--eval-episodes", "1"]
+    command += ["--n-evaluations", "1", "--no-optim-plots", "-f", str(tmp_path), "--seed", "0"]
+    command += ["--hyperparams", "buffer_size:500", "gradient_steps:2"]
+    result = subprocess.run(command, capture_output=True, text=True, env=ENV, timeout=600, cwd=ROOT)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    params = result.stdout.split("Params:", 1)[1].split("User Attributes", 1)[0]
+    for name in ("d_model", "n_heads", "context_len", "n_sampled_goal", "learning_rate"):
+        assert f"    {name}: " in params, params
+
+
 @pytest.mark.parametrize("algo", list(ALGOS))
 def test_clear_errors(algo: str) -> None:
     with pytest.raises(ValueError, match="share_features_extractor=False"):
