@@ -22,6 +22,7 @@ import csv
 import os
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -113,12 +114,33 @@ def zoo_command(args: argparse.Namespace, variant: str, seed: int, folder: Path,
         "--hyperparams",
         f"callback:{callback}",
         *([f"buffer_size:{args.buffer_size}"] if args.buffer_size else []),
+        *getattr(args, "extra_hyperparams", []),  # a study's overrides (sb3_conther.study), key:value
     ]
     if args.env_kwargs:
         command += ["--env-kwargs", *args.env_kwargs]
     if args.progress:
         command.append("--progress")
     return command
+
+
+def exit_with_parent() -> None:
+    """
+    In a training process started by a comparison or a study worker: exit as soon as that process has died.
+
+    Otherwise a killed comparison or worker would leave its run training while the queue hands the same run to
+    another worker, two processes writing one run folder. The parent's pid comes in
+    ``SB3_CONTHER_PARENT_PID``; without it this does nothing.
+    """
+    parent = os.environ.pop("SB3_CONTHER_PARENT_PID", None)  # popped: this process's own children are not watched
+    if not parent:
+        return
+
+    def watch() -> None:
+        while os.getppid() == int(parent):
+            time.sleep(1.0)
+        os._exit(70)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def run_one(args: argparse.Namespace, variant: str, seed: int, n_timesteps: int, epochs: int) -> str:
@@ -129,6 +151,9 @@ def run_one(args: argparse.Namespace, variant: str, seed: int, n_timesteps: int,
     folder.mkdir(parents=True, exist_ok=True)
     command = zoo_command(args, variant, seed, folder, n_timesteps)
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
+    # The run exits when this process dies (exit_with_parent): a killed comparison or
+    # study worker leaves no run training on its own, so whoever resumes it is the only one writing.
+    env["SB3_CONTHER_PARENT_PID"] = str(os.getpid())
     if args.progress:  # one run in the foreground: its progress bar and epoch lines go to the terminal
         result = subprocess.run(command, env=env)
     else:

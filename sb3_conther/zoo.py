@@ -19,6 +19,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_conther.buffers import ContextHerReplayBuffer, GoalStrategy
 from sb3_conther.callbacks import EpochEvalCallback
+from sb3_conther.compare import exit_with_parent
 from sb3_conther.conther import CONTHER
 from sb3_conther.policies import TransformerTD3Policy
 from sb3_conther.wrappers import ContextWindowWrapper
@@ -268,6 +269,7 @@ def _commands() -> dict[str, Callable[[], None]]:
 def main(argv: Sequence[str] | None = None) -> None:
     """``zoo_plugin.py <command> [rl_zoo3 options]``: rl_zoo3's CLI with sb3_conther registered."""
     args = list(sys.argv[1:] if argv is None else argv)
+    exit_with_parent()  # started by a comparison or study worker: do not outlive it
     register()
     commands = _commands()
     if not args or args[0] not in commands:

@@ -1,0 +1,565 @@
+"""Studies: a declared grid of (task, env settings, variant, seed) runs, queued on Optuna's storage.
+
+    python -m sb3_conther.study run studies/reach.yml                 # local: sqlite, one worker per core
+    python -m sb3_conther.study run studies/reach.yml --workers 4 --storage postgresql://user@host/db
+    python -m sb3_conther.study work studies/reach.yml --storage postgresql://user@host/db   # another machine
+    python -m sb3_conther.study status studies/reach.yml
+    python -m sb3_conther.study report studies/reach.yml --docs docs/results.md
+
+A study file (``studies/*.yml``) names its runs; ``run`` puts every one of them that has not finished
+into an Optuna study (one enqueued trial per run, its key in the trial's ``cell`` user attribute) and
+starts workers that take trials from the queue. Each trial is one ``zoo_plugin.py train`` run through
+:func:`sb3_conther.compare.run_one`, in ``<runs>/<study>/<group>/<variant>/seed_<s>``, checkpointed at
+every epoch end; when it finishes, its ``epochs.csv`` is copied to
+``<results>/<group>/<variant>/seed_<s>.csv`` (with a small ``.json`` of its compute), the files a
+study keeps in git.
+
+The queue is Optuna's RDB storage with heartbeats (local default: ``sqlite:///<runs>/<study>/study.db``;
+several machines: any SQLAlchemy URL they can all reach). A worker that dies mid-run stops beating; once
+its trial is older than the grace period, the next worker to look fails it, Optuna's
+``RetryFailedTrialCallback`` queues a copy, and whoever takes the copy continues the run from its last
+epoch checkpoint: with the run folders on a shared file system from any machine, else on the same one
+(elsewhere it restarts from epoch 1). A run is never trained by two processes at once: the training
+process exits when its worker dies (:func:`sb3_conther.compare.exit_with_parent`).
+
+``report`` reads the committed CSVs alone and writes, per group, the table (mean and 95 % percentile-
+bootstrap intervals over seeds) and the learning curves; ``--docs`` also rewrites the study's block in
+a Markdown file, so that the published tables are the recomputed ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import yaml
+
+from sb3_conther import compare
+
+#: Variants beyond the paper's five, each with the algorithm it runs under.
+EXTRA_VARIANTS = {"sb3_td3_her": "SB3 TD3+HER (MultiInputPolicy)"}
+LABELS = {**compare.VARIANTS, **EXTRA_VARIANTS}
+#: Algorithm per variant where it is not CONTHER (the paper's actor loss).
+VARIANT_ALGOS = {"sb3_td3_her": "td3"}
+#: The paper's baselines, against whose mean and best CONTHER-v1's gain is reported (section IV-B).
+PAPER_BASELINES = ("conther_v0", "td3_context", "td3_her", "td3")
+STUDY_KEYS = {"study", "results", "epochs", "episodes_per_epoch", "eval_episodes", "hyperparams", "overrides", "groups"}
+GROUP_KEYS = {"name", "task", "variants", "seeds", "env_kwargs", "epochs", "algo"}
+DOCS_BEGIN, DOCS_END = "<!-- study {name}: begin (python -m sb3_conther.study report) -->", "<!-- study {name}: end -->"
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One run of a study."""
+
+    group: str
+    task: str
+    variant: str
+    seed: int
+    algo: str
+    epochs: int
+    env_kwargs: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def key(self) -> str:
+        return f"{self.group}/{self.variant}/seed_{self.seed}"
+
+
+@dataclass
+class Study:
+    """A study file: where its results go, the protocol, and its groups of runs."""
+
+    name: str
+    results: Path
+    groups: list[dict[str, Any]]
+    epochs: int | None = None
+    episodes_per_epoch: int = 50
+    eval_episodes: int = 10
+    hyperparams: Path = compare.HYPERPARAMS
+    overrides: list[str] = field(default_factory=list)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Study:
+        """Read and check a study file; every mistake is reported with what to change."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no study file {path}; the committed ones are in studies/*.yml")
+        spec = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(spec, dict):
+            raise ValueError(f"{path}: a study file is a mapping with keys {sorted(STUDY_KEYS)}")
+        unknown = set(spec) - STUDY_KEYS
+        if unknown:
+            raise ValueError(f"{path}: unknown keys {sorted(unknown)}; a study file has {sorted(STUDY_KEYS)}")
+        for key in ("study", "results", "groups"):
+            if key not in spec:
+                raise ValueError(f"{path}: missing '{key}' (a study needs a name, a results folder and groups of runs)")
+        root = path.resolve().parent.parent  # studies/<file> -> the checkout; relative paths start there
+        hyperparams = Path(spec.get("hyperparams", compare.HYPERPARAMS))
+        study = cls(
+            name=str(spec["study"]),
+            results=Path(spec["results"]) if Path(spec["results"]).is_absolute() else root / spec["results"],
+            groups=list(spec["groups"]),
+            epochs=spec.get("epochs"),
+            episodes_per_epoch=int(spec.get("episodes_per_epoch", 50)),
+            eval_episodes=int(spec.get("eval_episodes", 10)),
+            hyperparams=hyperparams if hyperparams.is_absolute() else root / hyperparams,
+            overrides=[str(item) for item in spec.get("overrides", [])],
+        )
+        study.cells()  # checks the groups
+        return study
+
+    def cells(self) -> list[Cell]:
+        cells: list[Cell] = []
+        for index, group in enumerate(self.groups):
+            where = f"study {self.name}, group {index + 1}"
+            if not isinstance(group, dict) or "task" not in group:
+                raise ValueError(f"{where}: a group is a mapping with at least 'task' (keys: {sorted(GROUP_KEYS)})")
+            unknown = set(group) - GROUP_KEYS
+            if unknown:
+                raise ValueError(f"{where}: unknown keys {sorted(unknown)}; a group has {sorted(GROUP_KEYS)}")
+            task = str(group["task"])
+            epochs = group.get("epochs", self.epochs) or compare.PAPER_EPOCHS.get(task, 20)
+            env_kwargs = tuple(sorted((group.get("env_kwargs") or {}).items()))
+            for variant in group.get("variants", ["conther_v1", "td3_her"]):
+                if not (self.hyperparams / f"{variant}.yml").is_file():
+                    found = sorted(p.stem for p in self.hyperparams.glob("*.yml"))
+                    raise ValueError(f"{where}: no hyperparams/{variant}.yml for variant '{variant}'; variants: {found}")
+                algo = str(group.get("algo", VARIANT_ALGOS.get(variant, "conther")))
+                for seed in group.get("seeds", [0, 1, 2]):
+                    cells.append(Cell(str(group.get("name", task)), task, variant, int(seed), algo, int(epochs), env_kwargs))
+        keys = [cell.key for cell in cells]
+        repeated = sorted({key for key in keys if keys.count(key) > 1})
+        if repeated:
+            raise ValueError(
+                f"study {self.name}: runs {repeated} are declared twice; give groups of the same task with "
+                "different env settings their own 'name'"
+            )
+        return cells
+
+
+def default_storage(study: Study, runs: Path) -> str:
+    folder = (runs / study.name).resolve()
+    folder.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{folder / 'study.db'}"
+
+
+def open_study(study: Study, storage: str, heartbeat: int = 60, grace: int | None = None) -> Any:
+    """The Optuna study that queues ``study``'s runs, on RDB storage with heartbeats and retries of dead runs."""
+    import optuna
+
+    engine_kwargs = {"connect_args": {"timeout": 60}} if storage.startswith("sqlite") else {}
+    with warnings.catch_warnings():  # heartbeats are "experimental" in Optuna since 2.8; the interface is used as documented
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        rdb = optuna.storages.RDBStorage(
+            storage,
+            engine_kwargs=engine_kwargs,
+            heartbeat_interval=heartbeat,
+            grace_period=grace or 5 * heartbeat,
+            # A stale (dead) run goes back in the queue as a copy with the same 'cell'; the retries are
+            # bounded so that a run that kills its worker every time does not loop for ever.
+            heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=5),
+        )
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    return optuna.create_study(study_name=study.name, storage=rdb, direction="maximize", load_if_exists=True)
+
+
+def enqueue(study: Study, optuna_study: Any) -> list[str]:
+    """Queue every run that is neither finished, nor queued, nor running; return their keys."""
+    from optuna.trial import TrialState
+
+    taken = {
+        trial.user_attrs.get("cell")
+        for trial in optuna_study.get_trials(deepcopy=False)
+        if trial.state in (TrialState.COMPLETE, TrialState.WAITING, TrialState.RUNNING)
+    }
+    added = []
+    for cell in study.cells():
+        if cell.key not in taken:
+            optuna_study.enqueue_trial({}, user_attrs={"cell": cell.key})
+            added.append(cell.key)
+    return added
+
+
+def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
+    """This machine's float32 matmul throughput now (GFLOP/s), measured the way benchmarks/update.py does."""
+    import torch as th
+
+    a, b = th.randn(size, size), th.randn(size, size)
+    a @ b
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
+
+
+def run_cell(study: Study, cell: Cell, runs: Path, threads: int = 1) -> float:
+    """Train (or continue, or keep) one run, copy its CSV into the results, return its last-5 success rate."""
+    args = SimpleNamespace(
+        out=runs / study.name / cell.group,
+        algo=cell.algo,
+        env=cell.task,
+        hyperparams=study.hyperparams,
+        threads=threads,
+        env_kwargs=[f"{key}:{value!r}" for key, value in cell.env_kwargs] or None,
+        episodes_per_epoch=study.episodes_per_epoch,
+        eval_episodes=study.eval_episodes,
+        stop_when_solved=None,
+        buffer_size=None,
+        progress=False,
+        extra_hyperparams=study.overrides,
+    )
+    n_timesteps = cell.epochs * study.episodes_per_epoch * compare.episode_steps(cell.task)
+    gflops = matmul_gflops()
+    start = time.perf_counter()
+    message = compare.run_one(args, cell.variant, cell.seed, n_timesteps, cell.epochs)  # type: ignore[arg-type]
+    wall = time.perf_counter() - start
+    (written,) = compare.export_results(args.out, study.results / cell.group, [cell.variant], [cell.seed])
+    values = compare.read_epochs(written)
+    if len(values["epoch"]) < cell.epochs:
+        raise RuntimeError(f"{cell.key}: {len(values['epoch'])} of {cell.epochs} epochs after training; see {args.out}")
+    compute = written.with_suffix(".json")
+    if "trained" in message or not compute.is_file():  # a kept run keeps the compute of its training
+        compute.write_text(
+            json.dumps({"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads}) + "\n"
+        )
+    return float(np.mean(values["success_rate"][-5:]))
+
+
+def work(study: Study, storage: str, runs: Path, heartbeat: int = 60, grace: int | None = None, poll: float = 5.0) -> int:
+    """
+    Take runs from the queue until none is queued or running; return how many this worker finished.
+
+    A worker with nothing to take waits while others run: one of their runs may go stale and come back.
+    """
+    import optuna
+    from optuna.trial import TrialState
+
+    optuna_study = open_study(study, storage, heartbeat, grace)
+    cells = {cell.key: cell for cell in study.cells()}
+    done = 0
+
+    def objective(trial: optuna.Trial) -> float:
+        key = trial.user_attrs.get("cell")
+        if key is None:  # two workers raced for the last queued run; this trial is nobody's
+            raise optuna.TrialPruned("nothing was queued")
+        if key not in cells:
+            raise RuntimeError(f"the queue holds {key}, which {study.name}'s study file no longer declares")
+        print(f"[{study.name}] {key}: started (trial {trial.number}, pid {os.getpid()})", flush=True)
+        value = run_cell(study, cells[key], runs)
+        print(f"[{study.name}] {key}: finished, last-5 success rate {value:.3f}", flush=True)
+        return value
+
+    while True:
+        if not optuna_study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
+            optuna.storages.fail_stale_trials(optuna_study)  # dead workers' runs come back as WAITING copies
+            if not optuna_study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
+                if not optuna_study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+                    return done
+                time.sleep(poll)
+                continue
+        before = len(optuna_study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
+        optuna_study.optimize(objective, n_trials=1, catch=(RuntimeError,))
+        done += len(optuna_study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))) > before
+
+
+# ---------------------------------------------------------------------------------------------- statistics
+
+
+def bootstrap_interval(samples: Sequence[np.ndarray], statistic: Any, n_resamples: int = 10_000) -> tuple[float, float]:
+    """
+    The 95 % percentile-bootstrap interval of ``statistic`` over independent samples (seeds resampled
+    with replacement within each sample); NaN with fewer than two seeds in any sample.
+    """
+    from scipy.stats import bootstrap
+
+    if any(len(sample) < 2 for sample in samples):
+        return math.nan, math.nan
+    if all(np.ptp(sample) == 0 for sample in samples):  # every resample gives the same value
+        value = float(statistic(*samples, axis=-1))
+        return value, value
+    result = bootstrap(
+        tuple(np.asarray(sample, dtype=float) for sample in samples),
+        statistic,
+        n_resamples=n_resamples,
+        confidence_level=0.95,
+        method="percentile",
+        vectorized=True,
+        rng=np.random.default_rng(0),
+    )
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)
+
+
+def _mean(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.mean(x, axis=axis)
+
+
+def run_metrics(values: dict[str, np.ndarray], last: int = 5, threshold: float = 0.9) -> dict[str, float]:
+    """
+    Per run: the paper's metric (share of validation transitions that succeed, mean of the last ``last``
+    epochs), final-step success over the same epochs, and the first epoch whose final-step success
+    reaches ``threshold`` (NaN if none did).
+    """
+    reached = np.flatnonzero(values["final_success_rate"] >= threshold)
+    return {
+        "success": float(np.mean(values["success_rate"][-last:])),
+        "final": float(np.mean(values["final_success_rate"][-last:])),
+        "epochs_to": float(values["epoch"][reached[0]]) if reached.size else math.nan,
+    }
+
+
+def read_results(results: Path, group: str, epochs: int) -> tuple[dict[str, dict[int, dict[str, np.ndarray]]], list[str]]:
+    """Finished runs per variant and seed from ``results/<group>/<variant>/seed_<s>.csv``, and the partial ones."""
+    finished: dict[str, dict[int, dict[str, np.ndarray]]] = {}
+    partial = []
+    for path in sorted((results / group).glob("*/seed_*.csv")):
+        values = compare.read_epochs(path)
+        variant, seed = path.parent.name, int(path.stem.removeprefix("seed_"))
+        if values and len(values["epoch"]) >= epochs:
+            finished.setdefault(variant, {})[seed] = {key: value[:epochs] for key, value in values.items()}
+        else:
+            partial.append(f"{variant}/seed_{seed} ({len(values.get('epoch', []))} of {epochs} epochs)")
+    return finished, partial
+
+
+def _fmt(mean: float, low: float, high: float, digits: int = 3, sign: bool = False) -> str:
+    if math.isnan(mean):
+        return "n/a"
+    number = f"{mean:+.{digits}f}" if sign else f"{mean:.{digits}f}"
+    if math.isnan(low):
+        return number
+    return f"{number} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def _order(variants: Sequence[str]) -> list[str]:
+    known = list(LABELS)
+    return sorted(variants, key=lambda v: (known.index(v) if v in known else len(known), v))
+
+
+def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5) -> tuple[str, dict[str, Any]]:
+    """The Markdown table of one group, from its CSVs alone, and the numbers behind it."""
+    finished, partial = read_results(study.results, group, epochs)
+    name = f"**{task}**" if group == task else f"**{group}** ({task})"
+    lines = [
+        f"{name}: {epochs} epochs of {study.episodes_per_epoch} episodes, "
+        f"{study.eval_episodes} validation episodes per epoch; means over the last {last} epochs",
+        "",
+        "| variant | seeds | success rate (paper's metric) | final-step success "
+        "| first epoch with final-step success >= 0.9 |",
+        "|---|---|---|---|---|",
+    ]
+    numbers: dict[str, Any] = {}
+    per_variant: dict[str, dict[str, np.ndarray]] = {}
+    for variant in _order(list(finished)):
+        runs = finished[variant]
+        metrics = [run_metrics(runs[seed], last) for seed in sorted(runs)]
+        arrays = {key: np.array([m[key] for m in metrics]) for key in metrics[0]}
+        per_variant[variant] = arrays
+        cells = []
+        for key in ("success", "final"):
+            mean = float(np.mean(arrays[key]))
+            cells.append(_fmt(mean, *bootstrap_interval([arrays[key]], _mean)))
+            numbers[f"{variant}/{key}"] = mean
+        # A run that never reached 0.9 counts as epochs + 1 (censored), so the mean is a lower bound there.
+        to = np.where(np.isnan(arrays["epochs_to"]), epochs + 1, arrays["epochs_to"])
+        reached = int(np.sum(~np.isnan(arrays["epochs_to"])))
+        if reached:
+            mean_to = _fmt(float(np.mean(to)), *bootstrap_interval([to], _mean), digits=1)
+            cells.append(f"{mean_to} ({reached}/{len(to)} reached)")
+        else:
+            cells.append(f"not by epoch {epochs} (0/{len(to)})")
+        seeds = ", ".join(str(seed) for seed in sorted(runs))
+        lines.append(f"| {LABELS.get(variant, variant)} | {len(runs)} ({seeds}) | " + " | ".join(cells) + " |")
+    if "conther_v1" in per_variant:
+        v1 = per_variant["conther_v1"]["success"]
+        gains = []
+        baselines = [b for b in PAPER_BASELINES if b in per_variant]
+        if len(baselines) > 1:
+            others = [per_variant[b]["success"] for b in baselines]
+
+            def over_mean(first: np.ndarray, *rest: np.ndarray, axis: int = -1) -> np.ndarray:
+                return 100 * (np.mean(first, axis=axis) - np.mean([np.mean(r, axis=axis) for r in rest], axis=0))
+
+            gain = float(over_mean(v1, *others))
+            numbers["gain_over_mean_pp"] = gain
+            names = ", ".join(LABELS[b] for b in baselines)
+            gains.append(
+                f"- CONTHER-v1 over the mean of {names}: "
+                f"{_fmt(gain, *bootstrap_interval([v1, *others], over_mean), 1, True)} pp (paper: +38.46)"
+            )
+        for other in ("td3_her", "sb3_td3_her"):
+            if other in per_variant:
+
+                def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+                    return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
+
+                b = per_variant[other]["success"]
+                gain = float(diff(v1, b))
+                numbers[f"gain_over_{other}_pp"] = gain
+                paper = " (paper: +28.21)" if other == "td3_her" else ""
+                gains.append(
+                    f"- CONTHER-v1 over {LABELS[other]}: {_fmt(gain, *bootstrap_interval([v1, b], diff), 1, True)} pp{paper}"
+                )
+        if gains:
+            title = "Gain in success rate (paper's metric), percentage points [95 % bootstrap interval over seeds]:"
+            lines += ["", title, "", *gains]
+    if partial:
+        lines += ["", f"Not in the table (unfinished): {', '.join(partial)}."]
+    return "\n".join(lines), numbers
+
+
+def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> Path | None:
+    """Success rate and final-step success against epoch, mean and 95 % bootstrap band over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    finished, _ = read_results(study.results, group, epochs)
+    if not finished:
+        return None
+    panels = (("success_rate", "success rate (validation transitions)"), ("final_success_rate", "final-step success"))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        for variant in _order(list(finished)):
+            runs = np.stack([finished[variant][seed][key] for seed in sorted(finished[variant])])
+            x = np.arange(1, runs.shape[1] + 1)
+            mean = runs.mean(axis=0)
+            (line,) = ax.plot(x, mean, label=f"{LABELS.get(variant, variant)} ({runs.shape[0]} seeds)")
+            if runs.shape[0] > 1:
+                bands = np.array([bootstrap_interval([runs[:, i]], _mean, n_resamples=2000) for i in range(runs.shape[1])])
+                ax.fill_between(x, bands[:, 0], bands[:, 1], color=line.get_color(), alpha=0.2)
+        ax.set_title(title)
+        ax.set_xlabel("epoch")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{study.name}, {group}: mean over seeds, 95 % bootstrap band")
+    fig.tight_layout()
+    path = out / f"{group}.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def compute_table(study: Study) -> str:
+    """Wall time and machine speed per finished run, from the ``.json`` files beside the CSVs."""
+    lines = ["| run | wall time (min) | matmul GFLOP/s at its start |", "|---|---|---|"]
+    for path in sorted(study.results.glob("*/*/seed_*.json")):
+        info = json.loads(path.read_text())
+        key = f"{path.parent.parent.name}/{path.parent.name}/{path.stem}"
+        lines.append(f"| {key} | {info['wall_s'] / 60:.1f} | {info['matmul_gflops']:.0f} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
+def report(study: Study, last: int = 5) -> str:
+    """Every group's table and figure, from the results' CSVs alone; writes ``<results>/summary.md``."""
+    study.results.mkdir(parents=True, exist_ok=True)
+    groups: dict[str, tuple[str, int]] = {}
+    for cell in study.cells():
+        groups.setdefault(cell.group, (cell.task, cell.epochs))
+    parts = []
+    for group, (task, epochs) in groups.items():
+        table, _ = group_table(study, group, task, epochs, last)
+        figure = plot_group(study, group, task, epochs, study.results)
+        parts.append(table + (f"\n\n![{group}]({figure.name})" if figure else ""))
+    compute = compute_table(study)
+    if compute:
+        parts.append("Compute per run (one torch thread each; machines differ about 3x, so the matmul speed):\n\n" + compute)
+    text = "\n\n".join(parts) + "\n"
+    (study.results / "summary.md").write_text(text)
+    return text
+
+
+def docs_block(study: Study, text: str, docs: Path) -> str:
+    """``text`` as the block of ``study`` in a Markdown file under ``docs``' folder (figure links made relative)."""
+    relative = os.path.relpath(study.results, docs.resolve().parent)
+    linked = text.replace("](", f"]({relative}/").replace(f"]({relative}/http", "](http")
+    return f"{DOCS_BEGIN.format(name=study.name)}\n{linked}{DOCS_END.format(name=study.name)}"
+
+
+def update_docs(study: Study, text: str, docs: Path) -> None:
+    """Replace (or append) the study's block in ``docs``."""
+    block = docs_block(study, text, docs)
+    content = docs.read_text() if docs.is_file() else ""
+    begin, end = DOCS_BEGIN.format(name=study.name), DOCS_END.format(name=study.name)
+    if begin in content and end in content:
+        head, rest = content.split(begin, 1)
+        content = head + block + rest.split(end, 1)[1]
+    else:
+        content = content.rstrip("\n") + "\n\n" + block + "\n"
+    docs.write_text(content)
+
+
+def status(study: Study, storage: str) -> str:
+    from optuna.trial import TrialState
+
+    optuna_study = open_study(study, storage)
+    trials = optuna_study.get_trials(deepcopy=False)
+    state = {}
+    for trial in trials:  # the latest trial of a run decides its state (retries come after their failures)
+        if "cell" in trial.user_attrs:
+            state[trial.user_attrs["cell"]] = trial.state
+    lines = []
+    for cell in study.cells():
+        name = state[cell.key].name.lower() if cell.key in state else "not queued"
+        lines.append(f"{cell.key}: {name}")
+    complete = sum(1 for s in state.values() if s == TrialState.COMPLETE)
+    lines.append(f"{complete} of {len(study.cells())} runs finished")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("command", choices=["run", "work", "status", "report"])
+    parser.add_argument("study", type=Path, help="a study file, e.g. studies/reach.yml")
+    parser.add_argument("--runs", type=Path, default=Path("runs/studies"), help="folder of the run folders and checkpoints")
+    parser.add_argument("--storage", default=None, help="SQLAlchemy URL of the queue (default: sqlite in --runs)")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="run: workers started here")
+    parser.add_argument("--heartbeat", type=int, default=60, help="seconds between a worker's heartbeats")
+    parser.add_argument("--grace", type=int, default=None, help="seconds without a heartbeat before a run is retried")
+    parser.add_argument("--docs", type=Path, default=None, help="report: also rewrite the study's block in this file")
+    args = parser.parse_args(argv)
+    try:
+        study = Study.load(args.study)
+    except (ValueError, FileNotFoundError) as error:
+        parser.error(str(error))
+    storage = args.storage or default_storage(study, args.runs)
+    if args.command == "report":
+        text = report(study)
+        if args.docs is not None:
+            update_docs(study, text, args.docs)
+        print(text)
+        return
+    if args.command == "status":
+        print(status(study, storage))
+        return
+    if args.command == "work":
+        finished = work(study, storage, args.runs, args.heartbeat, args.grace)
+        print(f"[{study.name}] worker {os.getpid()}: {finished} runs finished")
+        return
+    added = enqueue(study, open_study(study, storage, args.heartbeat, args.grace))
+    print(f"[{study.name}] queued {len(added)} runs on {storage}; starting {args.workers} workers")
+    worker = [sys.executable, "-m", "sb3_conther.study", "work", str(args.study), "--runs", str(args.runs)]
+    worker += ["--storage", storage, "--heartbeat", str(args.heartbeat)] + (["--grace", str(args.grace)] if args.grace else [])
+    processes = [subprocess.Popen(worker) for _ in range(max(1, args.workers))]
+    codes = [process.wait() for process in processes]
+    print(report(study))
+    print(status(study, storage))
+    if any(codes):
+        raise SystemExit(f"a worker exited with {codes}; run the same command again to continue")
+
+
+if __name__ == "__main__":
+    main()

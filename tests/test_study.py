@@ -1,0 +1,182 @@
+"""The study runner: a grid queued on Optuna's RDB storage, workers that die and runs that come back."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from sb3_conther import compare, study
+
+ROOT = Path(__file__).resolve().parent.parent
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+#: A tiny budget of the real protocol and of the networks: epochs of 2 training episodes (50 steps, 2
+#: gradient steps after each), 1 validation episode per epoch.
+TINY = {
+    "episodes_per_epoch": 2,
+    "eval_episodes": 1,
+    "hyperparams": str(ROOT / "hyperparams"),
+    "overrides": [
+        "batch_size:32",
+        "gradient_steps:2",
+        "learning_starts:10",
+        "buffer_size:4000",
+        "policy_kwargs:dict(concat_last_step=True, net_arch=[32, 32])",
+    ],
+}
+
+
+def write_study(folder: Path, name: str, groups: list[dict], epochs: int) -> Path:
+    path = folder / "studies" / f"{name}.yml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    spec = {"study": name, "results": str(folder / "results"), "epochs": epochs, **TINY, "groups": groups}
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def cli(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:
+    result = subprocess.run(
+        [sys.executable, "-m", "sb3_conther.study", *args], capture_output=True, text=True, env=ENV, timeout=timeout
+    )
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+def trial_states(spec: Path, storage: str) -> dict[str, list[str]]:
+    """Per run, the states of every trial that carried it, oldest first."""
+    states: dict[str, list[str]] = {}
+    optuna_study = study.open_study(study.Study.load(spec), storage)
+    for trial in sorted(optuna_study.get_trials(deepcopy=False), key=lambda t: t.number):
+        if "cell" in trial.user_attrs:
+            states.setdefault(trial.user_attrs["cell"], []).append(trial.state.name)
+    return states
+
+
+def test_study_file_mistakes_say_what_to_change(tmp_path: Path) -> None:
+    good = {"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [0]}
+    spec = write_study(tmp_path, "s", [good], 2)
+    assert [cell.key for cell in study.Study.load(spec).cells()] == ["UR3Reach-v0/conther_v1/seed_0"]
+    cases = [
+        ({"groups": [{**good, "variants": ["conther_v9"]}]}, "no hyperparams/conther_v9.yml"),
+        ({"groups": [{**good, "seed": [1]}]}, "unknown keys ['seed']"),
+        ({"groups": [good, good]}, "declared twice"),
+        ({"epoch": 3}, "unknown keys ['epoch']"),
+    ]
+    for change, message in cases:
+        spec.write_text(yaml.safe_dump({**yaml.safe_load(spec.read_text()), **change}))
+        with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
+            study.Study.load(spec)
+        spec = write_study(tmp_path, "s", [good], 2)
+    with pytest.raises(FileNotFoundError, match="studies/"):
+        study.Study.load(tmp_path / "missing.yml")
+    # The same task twice is fine once the groups have names (e.g. two servos).
+    spec = write_study(tmp_path, "s", [{**good, "name": "ideal", "env_kwargs": {"max_joint_acceleration": None}}, good], 2)
+    cells = study.Study.load(spec).cells()
+    assert [c.key for c in cells] == ["ideal/conther_v1/seed_0", "UR3Reach-v0/conther_v1/seed_0"]
+    assert cells[0].env_kwargs == (("max_joint_acceleration", None),) and cells[1].env_kwargs == ()
+
+
+def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
+    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1", "td3_her"], "seeds": [0]}]
+    spec = write_study(tmp_path, "grid", groups, 2)
+    runs = tmp_path / "runs"
+    out = cli("run", str(spec), "--runs", str(runs), "--workers", "2", "--heartbeat", "2")
+    assert "2 of 2 runs finished" in out.stdout
+    results = tmp_path / "results" / "UR3Reach-v0"
+    for variant in ("conther_v1", "td3_her"):
+        rows = list(csv.DictReader(open(results / variant / "seed_0.csv")))
+        assert [row["epoch"] for row in rows] == ["1", "2"]
+        assert [row["episodes"] for row in rows] == ["2", "4"]
+        compute = json.loads((results / variant / "seed_0.json").read_text())
+        assert compute["wall_s"] > 0 and compute["matmul_gflops"] > 0
+    states = trial_states(spec, f"sqlite:///{(runs / 'grid' / 'study.db').resolve()}")
+    assert states == {"UR3Reach-v0/conther_v1/seed_0": ["COMPLETE"], "UR3Reach-v0/td3_her/seed_0": ["COMPLETE"]}
+    # The table is the CSVs': recompute the paper's metric by hand.
+    summary = (tmp_path / "results" / "summary.md").read_text()
+    for variant, label in (("conther_v1", "CONTHER-v1"), ("td3_her", "TD3+HER")):
+        values = compare.read_epochs(results / variant / "seed_0.csv")
+        line = next(line for line in summary.splitlines() if line.startswith(f"| {label} |"))
+        assert f"| {np.mean(values['success_rate']):.3f} |" in line
+    assert (tmp_path / "results" / "UR3Reach-v0.png").stat().st_size > 10_000
+    # Started again, the study has nothing to do and trains nothing.
+    again = cli("run", str(spec), "--runs", str(runs), "--workers", "1")
+    assert "queued 0 runs" in again.stdout
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if text in (entry / "cmdline").read_bytes().decode(errors="replace"):
+                    found.append(int(entry.name))
+            except OSError:
+                pass
+    return found
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the training process through /proc")
+def test_a_dead_workers_run_is_resumed_by_another_once(tmp_path: Path) -> None:
+    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [5]}]
+    spec = write_study(tmp_path, "kill", groups, 3)
+    runs = tmp_path / "runs"
+    loaded = study.Study.load(spec)
+    storage = study.default_storage(loaded, runs)
+    assert study.enqueue(loaded, study.open_study(loaded, storage)) == ["UR3Reach-v0/conther_v1/seed_5"]
+    worker = [sys.executable, "-m", "sb3_conther.study", "work", str(spec), "--runs", str(runs), "--storage", storage]
+    worker += ["--heartbeat", "1", "--grace", "4"]
+    first = subprocess.Popen(worker, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    run = runs / "kill" / "UR3Reach-v0" / "conther_v1" / "seed_5"
+    deadline = time.monotonic() + 600
+    while not (run / "checkpoints" / "epoch_0001").is_dir():
+        assert first.poll() is None, "the worker ended before it was killed"
+        assert time.monotonic() < deadline, "no checkpoint within 10 minutes"
+        time.sleep(0.05)
+    os.kill(first.pid, signal.SIGKILL)  # the worker only: its training process must notice and stop
+    first.wait()
+    deadline = time.monotonic() + 30
+    while _processes_mentioning(str(run)):
+        assert time.monotonic() < deadline, "the training process outlived its worker"
+        time.sleep(0.2)
+    second = subprocess.run(worker, env=ENV, capture_output=True, text=True, timeout=900)
+    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
+    assert "1 runs finished" in second.stdout
+    log = (run / "train.log").read_text()
+    assert log.count("sb3_conther: resuming from the end of epoch 1") == 1, log[-3000:]
+    rows = list(csv.DictReader(open(tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_5.csv")))
+    assert [row["epoch"] for row in rows] == ["1", "2", "3"]
+    assert [row["episodes"] for row in rows] == ["2", "4", "6"]
+    # One stale trial, failed by the second worker, and its one retry, complete: nothing lost, nothing twice.
+    assert trial_states(spec, storage) == {"UR3Reach-v0/conther_v1/seed_5": ["FAIL", "COMPLETE"]}
+
+
+def test_committed_results_match_the_published_tables() -> None:
+    """docs/results.md holds each study's block as `study report` writes it from the committed CSVs."""
+    docs = ROOT / "docs" / "results.md"
+    text = docs.read_text()
+    checked = 0
+    for path in sorted((ROOT / "studies").glob("*.yml")):
+        loaded = study.Study.load(path)
+        begin = study.DOCS_BEGIN.format(name=loaded.name)
+        if begin not in text:
+            continue
+        published = begin + text.split(begin, 1)[1].split(study.DOCS_END.format(name=loaded.name), 1)[0]
+        tables = "\n\n".join(
+            study.group_table(loaded, group, task, epochs)[0]
+            for group, (task, epochs) in {c.group: (c.task, c.epochs) for c in loaded.cells()}.items()
+        )
+        expected = study.docs_block(loaded, tables, docs).split(study.DOCS_END.format(name=loaded.name))[0]
+        # The tables (not the compute section, which depends on nothing recomputable) must be identical.
+        for table_line in [line for line in expected.splitlines() if line.startswith("|") or line.startswith("- ")]:
+            assert table_line in published, f"{loaded.name}: docs/results.md lacks {table_line!r}; run `study report --docs`"
+        checked += 1
+    assert checked >= 1, "docs/results.md publishes no study block"
