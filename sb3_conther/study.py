@@ -416,6 +416,14 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
             lines += ["", title, "", *gains]
     if partial:
         lines += ["", f"Not in the table (unfinished): {', '.join(partial)}."]
+    declared = [c for c in study.cells() if c.group == group]
+    missing = [
+        f"{c.variant}/seed_{c.seed}"
+        for c in declared
+        if not (study.results / c.group / c.variant / f"seed_{c.seed}.csv").is_file()
+    ]
+    if missing:
+        lines += ["", f"Not started: {', '.join(missing)}."]
     return "\n".join(lines), numbers
 
 
