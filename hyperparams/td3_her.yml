@@ -16,7 +16,7 @@ UR3Reach-v0: &reach
   n_timesteps: 62500  # 25 epochs
   policy: ContextTransformerPolicy
   policy_kwargs: "dict(concat_last_step=True, net_arch=[256, 256, 256])"
-  replay_buffer_class: ContextHerReplayBuffer
+  replay_buffer_class: sb3_conther.ContextHerReplayBuffer
   replay_buffer_kwargs: "dict(n_sampled_goal=4, goal_selection_strategy='future')"
   monitor_kwargs: "dict(info_keywords=('is_success',))"
   buffer_size: 1000000

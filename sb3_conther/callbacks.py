@@ -15,7 +15,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_conther.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
-from sb3_conther.wrappers import ContextWindowWrapper
+from sb3_conther.wrappers import ContextWindowWrapper, window_len_of
 
 #: Columns of ``epochs.csv``, one row per epoch.
 EPOCH_FIELDS = (
@@ -29,40 +29,46 @@ EPOCH_FIELDS = (
     "actor_loss",
     "critic_loss",
 )
+#: The actor loss's two terms (CONTHER.train logs them as train/actor_l2 and train/actor_q), per epoch
+#: through SB3's logger only: epochs.csv keeps 0.2.0's columns, which the committed results use.
+ACTOR_TERMS = {"actor_penalty": "train/actor_l2", "actor_q": "train/actor_q"}
 
 
 class EpochEvalCallback(BaseCallback):
     """
-    The epoch protocol of CONTHER (section IV-B): an epoch is ``episodes_per_epoch`` training episodes
-    (each followed by the algorithm's own gradient steps, ``train_freq=(1, "episode")``), then
-    ``n_eval_episodes`` deterministic validation episodes.
+        The epoch protocol of CONTHER (section IV-B): an epoch is ``episodes_per_epoch`` training episodes
+        (each followed by the algorithm's own gradient steps, ``train_freq=(1, "episode")``), then
+        ``n_eval_episodes`` deterministic validation episodes.
 
-    Per epoch it logs, under ``epoch/`` and as one row of ``<log_path>/epochs.csv``:
+        Per epoch it logs, as one row of ``<log_path>/epochs.csv`` and through SB3's logger under
+    ``epoch/`` (so TensorBoard, progress.csv and stdout show them, dumped at each epoch's end):
 
-    - ``success_rate``: the share of validation *transitions* whose step is a success (the metric of
-      the paper's figures);
-    - ``final_success_rate``: the share of validation episodes successful at their last step;
-    - ``mean_reward``: the mean reward per validation step, and ``mean_episode_return``;
-    - ``actor_loss`` and ``critic_loss``: means over the epoch's gradient steps.
+        - ``success_rate``: the share of validation *transitions* whose step is a success (the metric of
+          the paper's figures);
+        - ``final_success_rate``: the share of validation episodes successful at their last step;
+        - ``mean_reward``: the mean reward per validation step, and ``mean_episode_return``;
+        - ``actor_loss`` and ``critic_loss``: means over the epoch's gradient steps;
+        - logger only: ``actor_penalty`` (alpha * mean(mu(s)^2)) and ``actor_q`` (the Q term), the two
+          parts of CONTHER's actor loss, means over the epoch (absent for TD3, which logs neither).
 
-    The validation env is built from the training env's spec, with the same context window, so it
-    needs no YAML of its own.
+        The validation env is built from the training env's spec, with the same context window, so it
+        needs no YAML of its own.
 
-    With ``checkpoint_dir`` set, every epoch ends with a checkpoint there (:mod:`sb3_conther.checkpoint`:
-    networks, optimisers, replay buffer, envs, random states, this callback's state), written
-    atomically; a run started again with the same ``checkpoint_dir`` continues from the last whole
-    checkpoint and gives the epochs of an uninterrupted run. The checkpoints are deleted when the run
-    ends normally (``keep_checkpoints=False``).
+        With ``checkpoint_dir`` set, every epoch ends with a checkpoint there (:mod:`sb3_conther.checkpoint`:
+        networks, optimisers, replay buffer, envs, random states, this callback's state), written
+        atomically; a run started again with the same ``checkpoint_dir`` continues from the last whole
+        checkpoint and gives the epochs of an uninterrupted run. The checkpoints are deleted when the run
+        ends normally (``keep_checkpoints=False``).
 
-    :param episodes_per_epoch: Training episodes per epoch (50 in the paper).
-    :param n_eval_episodes: Validation episodes after each epoch (10 in the paper).
-    :param log_path: Folder of ``epochs.csv``; default: the logger's folder, else the current one.
-    :param eval_env: Validation env; None builds one from the training env.
-    :param checkpoint_dir: Folder of this run's epoch checkpoints; None saves none and resumes nothing.
-    :param keep_checkpoints: Keep the checkpoints after the run has ended normally.
-    :param stop_when_solved: Stop training once final-step success has been 1.0 for this many epochs
-        in a row (None: train to the budget).
-    :param verbose: 1 prints a line per epoch.
+        :param episodes_per_epoch: Training episodes per epoch (50 in the paper).
+        :param n_eval_episodes: Validation episodes after each epoch (10 in the paper).
+        :param log_path: Folder of ``epochs.csv``; default: the logger's folder, else the current one.
+        :param eval_env: Validation env; None builds one from the training env.
+        :param checkpoint_dir: Folder of this run's epoch checkpoints; None saves none and resumes nothing.
+        :param keep_checkpoints: Keep the checkpoints after the run has ended normally.
+        :param stop_when_solved: Stop training once final-step success has been 1.0 for this many epochs
+            in a row (None: train to the budget).
+        :param verbose: 1 prints a line per epoch.
     """
 
     def __init__(
@@ -96,6 +102,7 @@ class EpochEvalCallback(BaseCallback):
         self.history: list[dict[str, float]] = []
         self._actor_losses: list[float] = []
         self._critic_losses: list[float] = []
+        self._actor_terms: dict[str, list[float]] = {name: [] for name in ACTOR_TERMS}
         self._last_updates = -1
 
     # ------------------------------------------------------------------ set-up
@@ -115,7 +122,7 @@ class EpochEvalCallback(BaseCallback):
 
     # ------------------------------------------------------------------ checkpoints
     #: This callback's attributes that a resumed run needs.
-    _STATE = ("episodes", "epoch", "history", "_actor_losses", "_critic_losses", "_last_updates", "solved")
+    _STATE = ("episodes", "epoch", "history", "_actor_losses", "_critic_losses", "_last_updates", "solved", "_actor_terms")
 
     def _resume(self) -> None:
         assert self.checkpoint_dir is not None
@@ -131,7 +138,8 @@ class EpochEvalCallback(BaseCallback):
         self.model.set_env(train_env, force_reset=False)
         self.eval_env = eval_env
         for name in self._STATE:
-            setattr(self, name, state[name])
+            # A checkpoint of 0.2.0 has no _actor_terms: the epoch it ends in logs them from here on.
+            setattr(self, name, state.get(name, getattr(self, name)))
         print(
             f"sb3_conther: resuming from the end of epoch {self.epoch} ({self.model.num_timesteps} steps), "
             f"checkpoint {folder}; delete {self.checkpoint_dir} to start afresh",
@@ -150,7 +158,8 @@ class EpochEvalCallback(BaseCallback):
         spec = train_env.get_attr("unwrapped", indices=[0])[0].spec
         if spec is None:
             raise ValueError("EpochEvalCallback cannot rebuild an unregistered env; pass eval_env=... explicitly.")
-        context_len = train_env.get_attr("context_len", indices=[0])[0] if train_env.has_attr("context_len") else None
+        window_len = window_len_of(train_env.observation_space)
+        context_len = None if window_len is None else window_len - 1
 
         def make() -> gym.Env:
             env: gym.Env = Monitor(gym.make(spec.id, **spec.kwargs), info_keywords=("is_success",))
@@ -190,6 +199,9 @@ class EpochEvalCallback(BaseCallback):
             self._critic_losses.append(float(values["train/critic_loss"]))
         if "train/actor_loss" in values:
             self._actor_losses.append(float(values["train/actor_loss"]))
+        for name, key in ACTOR_TERMS.items():
+            if key in values:
+                self._actor_terms[name].append(float(values[key]))
 
     # ------------------------------------------------------------------ validation
     def validate(self) -> dict[str, float]:
@@ -236,6 +248,13 @@ class EpochEvalCallback(BaseCallback):
         self.history.append(row)
         for key, value in row.items():
             self.logger.record(f"epoch/{key}", value)
+        for name, terms in self._actor_terms.items():
+            if terms:
+                self.logger.record(f"epoch/{name}", float(np.mean(terms)))
+        self._actor_terms = {name: [] for name in ACTOR_TERMS}
+        # Written now, at the epoch's step: SB3 dumps only every log_interval episodes, and never
+        # after the last one, so the final epoch would otherwise not reach TensorBoard or the CSV.
+        self.logger.dump(self.num_timesteps)
         with open(self.csv_path, "a", newline="") as file:
             csv.writer(file).writerow([row[key] for key in EPOCH_FIELDS])
         if self.verbose:

@@ -14,7 +14,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
 from stable_baselines3.common.save_util import load_from_zip_file
-from stable_baselines3.common.type_aliases import GymEnv, PyTorchObs, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, Schedule
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.td3 import TD3
 from stable_baselines3.td3.policies import MlpPolicy, MultiInputPolicy, TD3Policy
@@ -276,6 +276,25 @@ class CONTHER(TD3):
                 check_context_len(data["observation_space"], env.observation_space)
                 check_goal_not_copied(data["observation_space"], env.observation_space)
             raise
+
+    def learn(
+        self: SelfCONTHER,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "CONTHER",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfCONTHER:
+        # Only the default differs: TD3.learn names TensorBoard runs "TD3", and rl_zoo3 passes no name.
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
 
     def _actor_q_values(self, observations: PyTorchObs, actions: th.Tensor) -> th.Tensor:
         """

@@ -1,15 +1,21 @@
-"""RL Zoo integration: ``--algo conther``, YAML names, Optuna over context/transformer/HER, predict-only enjoy.
+"""RL Zoo integration: ``--algo conther``, Optuna over context/transformer/HER, trial reloads, videos.
 
 ``register()`` is idempotent and must run before rl_zoo3 parses its arguments (``--algo`` choices
 are fixed then). ``main()`` is what ``zoo_plugin.py`` calls::
 
     python zoo_plugin.py train --algo conther --env UR3Reach-v0 -conf hyperparams/conther_v1.yml
     python zoo_plugin.py enjoy --algo conther --env UR3Reach-v0 -f logs/ --no-render
+    python zoo_plugin.py record_video --algo conther --env UR3Reach-v0 -f logs/ -n 100
+
+YAML files name sb3_conther's classes by dotted path (``sb3_conther.ContextHerReplayBuffer``), which
+rl_zoo3 resolves itself; the few writes into rl_zoo3 that remain are all in
+:mod:`sb3_conther.zoo_patches`.
 """
 
 from __future__ import annotations
 
 import os
+import runpy
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -17,44 +23,28 @@ from typing import Any
 import optuna
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from sb3_conther.buffers import ContextHerReplayBuffer, GoalStrategy
+import sb3_conther
+from sb3_conther.buffers import ContextHerReplayBuffer
 from sb3_conther.callbacks import EpochEvalCallback
 from sb3_conther.conther import CONTHER
-from sb3_conther.policies import TransformerTD3Policy
-from sb3_conther.wrappers import ContextWindowWrapper
-
-#: Names YAML strings may use (``replay_buffer_class: ContextHerReplayBuffer``, ...).
-YAML_NAMES: dict[str, Any] = {
-    "ContextHerReplayBuffer": ContextHerReplayBuffer,
-    "ContextWindowWrapper": ContextWindowWrapper,
-    "TransformerTD3Policy": TransformerTD3Policy,
-    "EpochEvalCallback": EpochEvalCallback,
-    "GoalStrategy": GoalStrategy,
-    "CONTHER": CONTHER,
-}
+from sb3_conther.wrappers import window_len_of
 
 CONTEXT_LENS = (2, 4, 6, 8, 10)
 #: CONTHER's own constructor arguments; a YAML run with ``--algo td3`` (or ddpg) leaves them out.
 CONTHER_ONLY_KEYS = ("action_l2", "actor_q", "target_update")
 HEAD_ARCHS = {"small": [64, 64, 64], "medium": [128, 128, 128], "big": [256, 256, 256], "verybig": [512, 512, 512]}
+#: Trial parameters that only a context trial has: they tell its params from rl_zoo3's own samplers'.
+TRANSFORMER_KEYS = frozenset({"d_model", "n_heads", "n_layers", "ff_dim", "gated", "context_len"})
+#: The nested settings a trial refines rather than replaces (rl_zoo3 would replace them whole).
+NESTED_KEYS = ("policy_kwargs", "replay_buffer_kwargs")
 
 
 def register() -> None:
-    """Add ``conther`` to rl_zoo3's algorithms, YAML names to its namespace, and its Optuna sampler."""
-    import rl_zoo3.exp_manager as exp_manager
-    import rl_zoo3.hyperparams_opt as hyperparams_opt
-    import rl_zoo3.train as zoo_train
-    import rl_zoo3.utils as zoo_utils
+    """Make ``--algo conther`` and the context YAMLs work in rl_zoo3 (see :mod:`sb3_conther.zoo_patches`)."""
+    import conther_envs  # noqa: F401  (registers the UR3 envs; --gym-packages conther_envs does the same)
+    from sb3_conther import zoo_patches
 
-    import conther_envs  # noqa: F401  (registers the UR3 envs)
-
-    zoo_utils.ALGOS["conther"] = CONTHER
-    for name, obj in YAML_NAMES.items():
-        # rl_zoo3 evals policy_kwargs / replay_buffer_class strings in exp_manager's globals.
-        setattr(exp_manager, name, obj)
-    hyperparams_opt.HYPERPARAMS_SAMPLER.setdefault("conther", hyperparams_opt.HYPERPARAMS_SAMPLER["td3"])
-    hyperparams_opt.HYPERPARAMS_CONVERTER["conther"] = convert_context_params  # type: ignore[assignment]
-    zoo_train.ExperimentManager = ContextExperimentManager  # type: ignore[misc]
+    zoo_patches.install()
 
 
 # ---------------------------------------------------------------------------------------------- Optuna
@@ -129,9 +119,38 @@ def _context_wrapper_spec(spec: Any, context_len: int) -> list[dict[str, dict[st
     ]
 
 
-def _window_in(spec: Any) -> bool:
-    """Whether the YAML's wrappers give the env a window of more than one step."""
-    return any(_is_context_wrapper(name) and int(kwargs.get("context_len", 6)) > 0 for name, kwargs in _wrapper_entries(spec))
+def _resolve_buffer_class(value: Any) -> Any:
+    """
+    A YAML ``replay_buffer_class`` string as a class, where rl_zoo3 would ``eval`` it in its own module.
+
+    rl_zoo3 evaluates the string in exp_manager's globals (exp_manager.py:480), where only its own
+    imports are names: a dotted path (``sb3_conther.ContextHerReplayBuffer``) goes through its
+    ``get_class_by_name`` instead, and a bare sb3_conther name (0.2.0's YAML files) through the
+    package's ``__all__``. Anything else is left to rl_zoo3 (``HerReplayBuffer``, ``dict(...)``).
+    """
+    from rl_zoo3.utils import get_class_by_name
+
+    if not isinstance(value, str):
+        return value
+    name = value.strip()
+    if name.isidentifier() and name in sb3_conther.__all__:
+        return getattr(sb3_conther, name)
+    if "." in name and "(" not in name:
+        return get_class_by_name(name)
+    return value
+
+
+def _uses_context(hyperparams: dict[str, Any]) -> bool:
+    """Whether a YAML entry (after rl_zoo3's pre-processing) uses sb3_conther's policy or buffer."""
+    from sb3_conther.policies import POLICY_ALIAS
+
+    policy = hyperparams.get("policy", "")
+    buffer_class = hyperparams.get("replay_buffer_class")
+    return (
+        policy == POLICY_ALIAS
+        or (isinstance(policy, type) and policy.__module__.startswith("sb3_conther."))
+        or (isinstance(buffer_class, type) and issubclass(buffer_class, ContextHerReplayBuffer))
+    )
 
 
 def _exp_manager_base() -> type:
@@ -142,22 +161,53 @@ def _exp_manager_base() -> type:
 
 class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
     """
-    rl_zoo3's ExperimentManager, taught the context parameters when tuning with Optuna.
+    rl_zoo3's ExperimentManager, for YAML files that use sb3_conther's policy and buffer.
 
-    rl_zoo3's own sampler recognises HER only by ``== HerReplayBuffer`` and replaces
-    ``policy_kwargs`` with ``{net_arch}``; for a YAML that uses the context policy or
-    ContextHerReplayBuffer this manager samples the TD3, transformer, window and HER parameters
-    and merges them into the YAML's ``policy_kwargs`` and ``replay_buffer_kwargs``. The
-    training protocol (``train_freq``, ``gradient_steps``) is kept as the YAML states it.
+    - ``--algo td3`` (or any algorithm but CONTHER) runs a CONTHER YAML without CONTHER's own keys.
+    - ``-optimize`` samples the TD3, transformer, window and HER parameters
+      (:func:`sample_context_params`) and merges them into the YAML's ``policy_kwargs`` and
+      ``replay_buffer_kwargs``: rl_zoo3's own sampler recognises HER only by ``== HerReplayBuffer``
+      and replaces ``policy_kwargs`` with ``{net_arch}``. The training protocol (``train_freq``,
+      ``gradient_steps``) stays as the YAML states it.
+    - ``--storage/--study-name/--trial-id`` reloads such a trial with the YAML's own settings kept
+      (``concat_last_step``, the buffer class) and the trial's window length on the env wrapper.
+    - ``EpochEvalCallback`` writes next to the run's model, with resumable checkpoints per (env, seed).
     """
 
-    _env_wrapper_spec: Any = None
     env_wrapper: Callable | None
     env_kwargs: dict[str, Any]
     eval_env_kwargs: dict[str, Any]
+    _env_wrapper_spec: Any = None
+    _trial_nested: dict[str, dict[str, Any]] | None = None
+    _windowed: bool | None = None
+
+    # ------------------------------------------------------------------ YAML
+    def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        self._trial_nested = {}
+        hyperparams, saved = super().read_hyperparameters()
+        # rl_zoo3 merges a reloaded trial with dict.update (exp_manager.py:362): the trial's policy_kwargs
+        # would replace the YAML's whole, concat_last_step included. Merge them one level down instead,
+        # unless --hyperparams set the key (the command line wins, as in rl_zoo3).
+        import rl_zoo3.exp_manager as exp_manager
+
+        custom = self.custom_hyperparams or {}
+        for key, trial_value in (self._trial_nested or {}).items():
+            if key in custom:
+                continue
+            base = hyperparams.get(key) or {}
+            if isinstance(base, str):
+                base = eval(base, vars(exp_manager))  # as rl_zoo3 itself reads it (exp_manager.py:480)
+            hyperparams[key] = saved[key] = {**base, **trial_value}
+        return hyperparams, dict(sorted(saved.items()))
+
+    def load_trial(self, storage: str, study_name: str, trial_id: int | None = None, convert: bool = True) -> dict[str, Any]:
+        params = super().load_trial(storage, study_name, trial_id, convert)
+        if convert and TRANSFORMER_KEYS & set(params.get("policy_kwargs", {})):
+            self._trial_nested = {key: params.pop(key) for key in NESTED_KEYS if key in params}
+        return params
 
     def _preprocess_hyperparams(self, hyperparams: dict[str, Any]) -> Any:
-        from rl_zoo3.utils import ALGOS
+        from rl_zoo3.utils import ALGOS, get_wrapper_class
 
         self._env_wrapper_spec = hyperparams.get("env_wrapper")
         if not issubclass(ALGOS[self.algo], CONTHER):
@@ -165,8 +215,24 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
             dropped = {key: hyperparams.pop(key) for key in CONTHER_ONLY_KEYS if key in hyperparams}
             if dropped:
                 print(f"sb3_conther: --algo {self.algo} has no {sorted(dropped)}; left out {dropped} (TD3's own behaviour)")
-        return super()._preprocess_hyperparams(hyperparams)
+        if "replay_buffer_class" in hyperparams:
+            hyperparams["replay_buffer_class"] = _resolve_buffer_class(hyperparams["replay_buffer_class"])
+        # A reloaded context trial's window length configures the env wrapper, not the model.
+        context_len = hyperparams.pop("context_len", None)
+        processed, env_wrapper, callbacks, vec_env_wrapper = super()._preprocess_hyperparams(hyperparams)
+        if context_len is not None:
+            env_wrapper = get_wrapper_class({"env_wrapper": _context_wrapper_spec(self._env_wrapper_spec, context_len)})
+            self._tie_update_period(context_len)
+        return processed, env_wrapper, callbacks, vec_env_wrapper
 
+    def _tie_update_period(self, context_len: int) -> dict[str, Any]:
+        """The paper ties the trajectory tasks' update period to the context, K/2 steps; return the env kwargs."""
+        if "update_every" in self.env_kwargs:
+            self.env_kwargs = {**self.env_kwargs, "update_every": max(1, context_len // 2)}
+            self.eval_env_kwargs = {**self.eval_env_kwargs, "update_every": max(1, context_len // 2)}
+        return self.env_kwargs
+
+    # ------------------------------------------------------------------ training
     def learn(self, model: BaseAlgorithm) -> None:
         # The epoch metrics go next to the run's model and monitor files.
         for callback in self.callbacks:
@@ -180,30 +246,34 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
                 callback.checkpoint_dir = os.path.join(self.log_path, f"{self.env_name}_seed{self.seed}.checkpoints")
         super().learn(model)
 
-    def _uses_context(self) -> bool:
-        base = self._hyperparams
-        policy = base.get("policy", "")
-        return self.algo in ("conther", "td3") and (
-            policy in ("ContextTransformerPolicy", TransformerTD3Policy)
-            or base.get("replay_buffer_class") is ContextHerReplayBuffer
-        )
+    # ------------------------------------------------------------------ Optuna
+    def _env_is_windowed(self) -> bool:
+        """Whether the YAML's env carries a window (asked of one env built as the runs build it)."""
+        if self._windowed is None:
+            env = self.create_envs(1, no_log=True)
+            self._windowed = window_len_of(env.observation_space) is not None
+            env.close()
+        return self._windowed
 
     def objective(self, trial: optuna.Trial) -> float:
-        if not self._uses_context():
-            return super().objective(trial)
-        from rl_zoo3.hyperparams_opt import HYPERPARAMS_SAMPLER
-        from rl_zoo3.utils import get_wrapper_class
+        from sb3_conther import zoo_patches
 
         base = self._hyperparams
-        windowed = _window_in(self._env_wrapper_spec)
+        if not _uses_context(base):
+            return super().objective(trial)
+        from rl_zoo3.utils import get_wrapper_class
+
+        windowed = self._env_is_windowed()
+        buffer_class = base.get("replay_buffer_class")
         relabels = (
-            base.get("replay_buffer_class") is ContextHerReplayBuffer
+            isinstance(buffer_class, type)
+            and issubclass(buffer_class, ContextHerReplayBuffer)
             and (base.get("replay_buffer_kwargs") or {}).get("n_sampled_goal", 4) > 0
         )
-        original_sampler, original_wrapper = HYPERPARAMS_SAMPLER[self.algo], self.env_wrapper
+        original_wrapper = self.env_wrapper
         original_env_kwargs, original_eval_kwargs = self.env_kwargs, self.eval_env_kwargs
 
-        def sampler(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+        def sampler(trial: optuna.Trial) -> dict[str, Any]:
             sampled = convert_context_params(sample_context_params(trial, self.algo, windowed, relabels))
             context_len = sampled.pop("context_len", None)
             if context_len is not None:
@@ -211,63 +281,59 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
                     {"env_wrapper": _context_wrapper_spec(self._env_wrapper_spec, context_len)}
                 )
                 if "update_every" in original_env_kwargs:
-                    # The paper ties the trajectory tasks' update period to the context: K/2 steps.
-                    self.env_kwargs = {**original_env_kwargs, "update_every": max(1, context_len // 2)}
-                    self.eval_env_kwargs = {**original_eval_kwargs, "update_every": max(1, context_len // 2)}
-                    trial.set_user_attr("env_kwargs", self.env_kwargs)  # what a reload of this trial needs
-            sampled["policy_kwargs"] = {**(base.get("policy_kwargs") or {}), **sampled.get("policy_kwargs", {})}
-            if "replay_buffer_kwargs" in sampled:
-                sampled["replay_buffer_kwargs"] = {
-                    **(base.get("replay_buffer_kwargs") or {}),
-                    **sampled["replay_buffer_kwargs"],
-                }
+                    trial.set_user_attr("env_kwargs", self._tie_update_period(context_len))  # what a reload needs
+            for key in NESTED_KEYS:
+                if key in sampled:
+                    sampled[key] = {**(base.get(key) or {}), **sampled[key]}
+            sampled.setdefault("policy_kwargs", base.get("policy_kwargs") or {})
             return sampled
 
-        HYPERPARAMS_SAMPLER[self.algo] = sampler
         try:
-            return super().objective(trial)
+            with zoo_patches.sampling_with(sampler):
+                return super().objective(trial)
         finally:
-            HYPERPARAMS_SAMPLER[self.algo] = original_sampler
             self.env_wrapper = original_wrapper
             self.env_kwargs, self.eval_env_kwargs = original_env_kwargs, original_eval_kwargs
 
 
-# ---------------------------------------------------------------------------------------------- enjoy
-class _PredictOnlyLoader:
-    """Loads a model with a one-step replay buffer: enjoy only predicts (rl_zoo3 does this for td3 only)."""
-
-    def __init__(self, algo_class: type[BaseAlgorithm]) -> None:
-        self.algo_class = algo_class
-
-    def load(self, *args: Any, **kwargs: Any) -> BaseAlgorithm:
-        kwargs.setdefault("buffer_size", 1)
-        return self.algo_class.load(*args, **kwargs)
-
-
-def _enjoy() -> None:
-    import rl_zoo3.enjoy as zoo_enjoy
-    import rl_zoo3.utils as zoo_utils
-
-    zoo_enjoy.ALGOS = {**zoo_utils.ALGOS, "conther": _PredictOnlyLoader(CONTHER)}  # type: ignore[dict-item]
-    zoo_enjoy.enjoy()
+# ---------------------------------------------------------------------------------------------- commands
+def _record_video() -> None:
+    # rl_zoo3.record_video is a script (all its code under `if __name__ == "__main__"`): run it as one.
+    runpy.run_module("rl_zoo3.record_video", run_name="__main__", alter_sys=True)
 
 
 def _commands() -> dict[str, Callable[[], None]]:
+    from rl_zoo3.enjoy import enjoy
     from rl_zoo3.plots import all_plots, plot_from_file, plot_train
     from rl_zoo3.train import train
 
     return {
         "train": train,
-        "enjoy": _enjoy,
+        "enjoy": enjoy,
+        "record_video": _record_video,
         "plot_train": plot_train,
         "all_plots": all_plots,
         "plot_from_file": plot_from_file,
     }
 
 
+def offscreen_gl() -> None:
+    """
+    Choose an offscreen OpenGL backend for MuJoCo when there is no display and none was chosen.
+
+    MuJoCo reads ``MUJOCO_GL`` once, when it is imported; its default (GLFW) needs a display. EGL
+    works without one (Mesa's software EGL on a machine without a GPU); set ``MUJOCO_GL=osmesa`` to
+    use OSMesa instead.
+    """
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """``zoo_plugin.py <command> [rl_zoo3 options]``: rl_zoo3's CLI with sb3_conther registered."""
     args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] == "record_video":
+        offscreen_gl()  # before register() imports MuJoCo
     register()
     commands = _commands()
     if not args or args[0] not in commands:

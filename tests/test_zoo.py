@@ -20,7 +20,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 import conther_envs  # noqa: F401
 from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper, EpochEvalCallback
 from sb3_conther.compare import VARIANTS
-from sb3_conther.zoo import convert_context_params, register
+from sb3_conther.zoo import _resolve_buffer_class, convert_context_params, register
 
 ROOT = Path(__file__).resolve().parent.parent
 HYPERPARAMS = ROOT / "hyperparams"
@@ -60,9 +60,13 @@ def test_yaml_files_resolve() -> None:
             assert params["policy"] in CONTHER.policy_aliases and params["policy"] in TD3.policy_aliases
             kwargs = {
                 key: eval(params[key], vars(exp_manager))
-                for key in ("policy_kwargs", "replay_buffer_class", "replay_buffer_kwargs", "monitor_kwargs")
+                for key in ("policy_kwargs", "replay_buffer_kwargs", "monitor_kwargs")
                 if key in params
             }
+            if "replay_buffer_class" in params:
+                # A dotted path, resolved as ContextExperimentManager resolves it (rl_zoo3 alone would eval it).
+                assert params["replay_buffer_class"] == "sb3_conther.ContextHerReplayBuffer", path.name
+                kwargs["replay_buffer_class"] = _resolve_buffer_class(params["replay_buffer_class"])
             wrapper = get_wrapper_class(params)
             callbacks = get_callback_list(params)
             assert [type(c) for c in callbacks] == [EpochEvalCallback]

@@ -1,0 +1,229 @@
+"""
+Every write sb3_conther makes into rl_zoo3 (2.9.2), in one place, each where rl_zoo3 offers no public hook.
+
+What rl_zoo3 does offer is used instead of patching: dotted class names in YAML (``env_wrapper``,
+``callback``, ``policy``, resolved by its own ``get_wrapper_class`` / ``get_callback_list`` /
+``get_class_by_name``), ``--gym-packages``, and subclassing ``ExperimentManager``. What remains is
+four table or module entries, listed in :data:`PATCHES`. Each names the rl_zoo3 2.9.2 code it
+stands in for and carries a ``check`` that ``tests/test_zoo_patches.py`` runs: when rl_zoo3 changes
+underneath, that test fails with the patch's name and what moved, before a user's run breaks.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
+from dataclasses import dataclass
+from typing import Any
+
+import optuna
+
+#: The algorithms whose YAML may use the context policy and buffer (sac/tqc: sb3_conther's SAC/TQC
+#: context policies; the entries fall back to rl_zoo3's own sampler for every other YAML).
+CONTEXT_ALGOS = ("conther", "td3", "sac", "tqc")
+
+#: The sampler of the trial this thread is running (set by ContextExperimentManager.objective).
+#: A ContextVar, not a swap of the table entry: Optuna's ``--n-jobs`` runs trials in threads.
+TRIAL_SAMPLER: ContextVar[Callable[[optuna.Trial], dict[str, Any]] | None] = ContextVar("TRIAL_SAMPLER", default=None)
+
+
+@contextmanager
+def sampling_with(sampler: Callable[[optuna.Trial], dict[str, Any]]) -> Iterator[None]:
+    """Make ``sampler`` the one rl_zoo3's objective calls for the trials this thread runs inside the block."""
+    token = TRIAL_SAMPLER.set(sampler)
+    try:
+        yield
+    finally:
+        TRIAL_SAMPLER.reset(token)
+
+
+class ContextSampler:
+    """A ``HYPERPARAMS_SAMPLER`` entry: the running context trial's sampler, else rl_zoo3's own for the algo."""
+
+    def __init__(self, fallback: Callable[..., dict[str, Any]]) -> None:
+        self.fallback = fallback
+
+    def __call__(self, trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
+        sampler = TRIAL_SAMPLER.get()
+        if sampler is None:
+            return self.fallback(trial, n_actions, n_envs, additional_args)
+        return sampler(trial)
+
+
+class ContextConverter:
+    """A ``HYPERPARAMS_CONVERTER`` entry: sb3_conther's conversion for a context trial's params, else rl_zoo3's."""
+
+    def __init__(self, fallback: Callable[[dict[str, Any]], dict[str, Any]]) -> None:
+        self.fallback = fallback
+
+    def __call__(self, params: dict[str, Any]) -> dict[str, Any]:
+        from sb3_conther.zoo import TRANSFORMER_KEYS, convert_context_params
+
+        if TRANSFORMER_KEYS & set(params):
+            return convert_context_params(params)
+        return self.fallback(params)
+
+
+# ---------------------------------------------------------------------------------------------- checks
+def _source_has(obj: Any, text: str, patch: str) -> None:
+    import rl_zoo3
+
+    source = inspect.getsource(obj)
+    if text not in source:
+        raise AssertionError(
+            f"rl_zoo3 {rl_zoo3.__version__}: {obj.__module__}.{obj.__qualname__} no longer contains {text!r}, which "
+            f"sb3_conther's patch {patch!r} stands in for (written against rl_zoo3 2.9.2); update "
+            "sb3_conther/zoo_patches.py for the new code."
+        )
+
+
+def _attribute(module: Any, name: str, patch: str) -> Any:
+    if not hasattr(module, name):
+        raise AssertionError(
+            f"{module.__name__}.{name} is gone, and sb3_conther's patch {patch!r} writes there (rl_zoo3 2.9.2 had "
+            "it); update sb3_conther/zoo_patches.py for the new rl_zoo3."
+        )
+    return getattr(module, name)
+
+
+def _check_algos() -> None:
+    import rl_zoo3.enjoy
+    import rl_zoo3.exp_manager
+    import rl_zoo3.train
+    import rl_zoo3.utils
+
+    algos = _attribute(rl_zoo3.utils, "ALGOS", "algos")
+    assert isinstance(algos, dict), f"rl_zoo3.utils.ALGOS is a {type(algos).__name__}, no longer a dict (patch 'algos')."
+    for module in (rl_zoo3.train, rl_zoo3.enjoy, rl_zoo3.exp_manager):
+        # The modules bind the dict itself at import: one entry reaches all of them only if it is the same dict.
+        assert _attribute(module, "ALGOS", "algos") is algos, (
+            f"{module.__name__}.ALGOS is no longer rl_zoo3.utils.ALGOS: patch 'algos' would not reach it."
+        )
+    _source_has(rl_zoo3.train.train, "choices=list(ALGOS.keys())", "algos")
+    _source_has(rl_zoo3.exp_manager.ExperimentManager.setup_experiment, "ALGOS[self.algo](", "algos")
+
+
+def _check_experiment_manager() -> None:
+    import rl_zoo3.exp_manager
+    import rl_zoo3.train
+
+    current = _attribute(rl_zoo3.train, "ExperimentManager", "experiment_manager")
+    assert issubclass(current, rl_zoo3.exp_manager.ExperimentManager)
+    _source_has(rl_zoo3.train.train, "exp_manager = ExperimentManager(", "experiment_manager")
+
+
+def _check_sampler() -> None:
+    import rl_zoo3.exp_manager
+    import rl_zoo3.hyperparams_opt
+
+    table = _attribute(rl_zoo3.hyperparams_opt, "HYPERPARAMS_SAMPLER", "sampler")
+    assert _attribute(rl_zoo3.exp_manager, "HYPERPARAMS_SAMPLER", "sampler") is table
+    assert "td3" in table, "rl_zoo3's HYPERPARAMS_SAMPLER has no 'td3' entry, which 'conther' falls back to (patch 'sampler')."
+    _source_has(
+        rl_zoo3.exp_manager.ExperimentManager.objective,
+        "HYPERPARAMS_SAMPLER[self.algo](trial, self.n_actions, n_envs, additional_args)",
+        "sampler",
+    )
+
+
+def _check_converter() -> None:
+    import rl_zoo3.exp_manager
+    import rl_zoo3.hyperparams_opt
+
+    table = _attribute(rl_zoo3.hyperparams_opt, "HYPERPARAMS_CONVERTER", "converter")
+    assert _attribute(rl_zoo3.exp_manager, "HYPERPARAMS_CONVERTER", "converter") is table
+    _source_has(rl_zoo3.exp_manager.ExperimentManager.load_trial, "HYPERPARAMS_CONVERTER[self.algo](params)", "converter")
+
+
+# ---------------------------------------------------------------------------------------------- installs
+def _install_algos() -> None:
+    import rl_zoo3.utils
+
+    from sb3_conther.conther import CONTHER
+
+    rl_zoo3.utils.ALGOS["conther"] = CONTHER
+
+
+def _install_experiment_manager() -> None:
+    import rl_zoo3.train
+
+    from sb3_conther.zoo import ContextExperimentManager
+
+    rl_zoo3.train.ExperimentManager = ContextExperimentManager  # type: ignore[misc]
+
+
+def _install_sampler() -> None:
+    import rl_zoo3.hyperparams_opt as opt
+
+    table: dict[str, Any] = opt.HYPERPARAMS_SAMPLER
+    for algo in CONTEXT_ALGOS:
+        current = table.get(algo, table["td3"])  # conther's plain YAMLs are TD3's search space
+        if not isinstance(current, ContextSampler):  # register() is idempotent
+            table[algo] = ContextSampler(current)
+
+
+def _install_converter() -> None:
+    import rl_zoo3.hyperparams_opt as opt
+
+    table: dict[str, Any] = opt.HYPERPARAMS_CONVERTER
+    for algo in CONTEXT_ALGOS:
+        current = table.get(algo, table["td3"])
+        if not isinstance(current, ContextConverter):
+            table[algo] = ContextConverter(current)
+
+
+@dataclass(frozen=True)
+class ZooPatch:
+    """One write into rl_zoo3: what it stands in for, why no public hook serves, how to check it still fits."""
+
+    name: str
+    replaces: str
+    why: str
+    install: Callable[[], None]
+    check: Callable[[], None]
+
+
+PATCHES: tuple[ZooPatch, ...] = (
+    ZooPatch(
+        "algos",
+        "rl_zoo3/utils.py `ALGOS` (line 27), read by train.py:23 / enjoy.py:24 / record_video.py:19 for the "
+        "--algo choices and by exp_manager.py:237,756,827, enjoy.py:204, record_video.py:131 for the class",
+        "rl_zoo3 has no algorithm registry or entry point; the --algo choices are fixed from this dict when "
+        "each command builds its parser.",
+        _install_algos,
+        _check_algos,
+    ),
+    ZooPatch(
+        "experiment_manager",
+        "rl_zoo3/train.py:233 `exp_manager = ExperimentManager(...)`",
+        "train() builds ExperimentManager by its module-global name and takes no class argument; the subclass "
+        "(ContextExperimentManager) is how the context YAMLs get their Optuna space, trial reloads, and "
+        "--algo td3 runs of CONTHER YAMLs.",
+        _install_experiment_manager,
+        _check_experiment_manager,
+    ),
+    ZooPatch(
+        "sampler",
+        "rl_zoo3/hyperparams_opt.py `HYPERPARAMS_SAMPLER` (line 492), called at exp_manager.py:814",
+        "the table is the only way to give an algorithm a search space; 'conther' needs an entry at all, and the "
+        "context algos' entries defer to the running context trial (TRIAL_SAMPLER), else to rl_zoo3's own.",
+        _install_sampler,
+        _check_sampler,
+    ),
+    ZooPatch(
+        "converter",
+        "rl_zoo3/hyperparams_opt.py `HYPERPARAMS_CONVERTER` (line 507), called by load_trial at exp_manager.py:397",
+        "--trial-id reloads a trial's params through this table only; the context trials' params (d_model, "
+        "context_len, ...) need sb3_conther's conversion.",
+        _install_converter,
+        _check_converter,
+    ),
+)
+
+
+def install() -> None:
+    """Apply every patch (idempotent)."""
+    for patch in PATCHES:
+        patch.install()
