@@ -31,9 +31,10 @@ type: setup
 # The main job: CONTHER-v1 on UR3Reach-v0, the paper's protocol (epochs of 50 episodes, each
 # followed by 40 gradient steps; 10 validation episodes per epoch), one seed, with a progress bar.
 # It stops once final-step success has been 1.0 for 3 epochs in a row, else at the paper's 25 epochs.
-# Interrupted (even by kill -9), the same command continues from the last finished epoch.
+# Interrupted (even by kill -9), the same command continues from the last finished epoch. It ends by
+# filming 100 steps of the trained policy offscreen (rl_zoo3 record_video): runs/main/videos/*/*.mp4.
 train: setup
-	$(BIN)/python -m sb3_conther.compare --env UR3Reach-v0 --variants conther_v1 --seeds 0 --threads 1 --progress --stop-when-solved 3 --out runs/main
+	$(BIN)/python -m sb3_conther.compare --env UR3Reach-v0 --variants conther_v1 --seeds 0 --threads 1 --progress --stop-when-solved 3 --out runs/main --video 100
 
 # The same run to the paper's full budget of 25 epochs.
 reproduce: setup

@@ -121,6 +121,40 @@ def zoo_command(args: argparse.Namespace, variant: str, seed: int, folder: Path,
     return command
 
 
+def video_command(args: argparse.Namespace, variant: str, seed: int, folder: Path) -> list[str]:
+    """rl_zoo3's own record_video, through the plugin, on the run's final model: ``args.video`` steps, offscreen."""
+    launcher = [str(ZOO_PLUGIN)] if ZOO_PLUGIN.is_file() else ["-c", "from sb3_conther.zoo import main; main()"]
+    command = [sys.executable, *launcher, "record_video", "--algo", args.algo, "--env", args.env, "-f", str(folder)]
+    # --no-render: the recorder renders each frame itself; rl_zoo3's extra render() would double the cost.
+    command += ["-n", str(args.video), "--seed", str(seed), "-o", str(video_dir(args.out, variant, seed)), "--no-render"]
+    if args.env_kwargs:
+        command += ["--env-kwargs", *args.env_kwargs]
+    return command
+
+
+def video_dir(out: Path, variant: str, seed: int) -> Path:
+    return out / "videos" / f"{variant}_seed_{seed}"
+
+
+def record_video(args: argparse.Namespace, variant: str, seed: int) -> Path:
+    """Write an MP4 of the trained policy (``args.video`` steps, deterministic) and return its path."""
+    folder = run_dir(args.out, variant, seed)
+    # MuJoCo needs an offscreen OpenGL without a display (EGL by default; MUJOCO_GL=osmesa also works).
+    env = {**os.environ, "OMP_NUM_THREADS": str(args.threads)}
+    if not (env.get("DISPLAY") or env.get("WAYLAND_DISPLAY")):
+        env.setdefault("MUJOCO_GL", "egl")
+    result = subprocess.run(video_command(args, variant, seed, folder), env=env, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise RuntimeError(
+            f"record_video for {variant} seed {seed} failed (exit {result.returncode}):\n{result.stderr[-2000:]}\n"
+            "Without a display MuJoCo renders through EGL; try MUJOCO_GL=osmesa, or leave out --video."
+        )
+    videos = sorted(video_dir(args.out, variant, seed).glob("*.mp4"), key=lambda p: p.stat().st_mtime)
+    if not videos:
+        raise RuntimeError(f"record_video for {variant} seed {seed} wrote no .mp4 under {video_dir(args.out, variant, seed)}.")
+    return videos[-1]
+
+
 def run_one(args: argparse.Namespace, variant: str, seed: int, n_timesteps: int, epochs: int) -> str:
     folder = run_dir(args.out, variant, seed)
     if finished(folder, epochs, args.stop_when_solved):
@@ -336,7 +370,17 @@ def main(argv: Sequence[str] | None = None) -> None:
         metavar="N",
         help="stop a run once final-step success has been 1.0 for N epochs in a row (default: the full budget)",
     )
+    parser.add_argument(
+        "--video",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="after training, record STEPS steps of each run's final policy as an MP4 (rl_zoo3's record_video, "
+        "offscreen) in <out>/videos/<variant>_seed_<s>/",
+    )
     args = parser.parse_args(argv)
+    if args.video is not None and args.video < 1:
+        parser.error(f"--video needs a number of steps >= 1, got {args.video}")
     if args.report is not None:
         data, common = collect_results(args.report, args.variants, args.seeds)
         if not data:
@@ -358,6 +402,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
             for message in pool.map(lambda run: run_one(args, run[0], run[1], n_timesteps, epochs), runs):
                 print(message, flush=True)
+    if args.video is not None:
+        for variant, seed in runs:
+            if finished(run_dir(args.out, variant, seed), epochs, args.stop_when_solved):
+                print(f"video: {record_video(args, variant, seed)}", flush=True)
     if args.export is not None:
         for path in export_results(args.out, args.export, args.variants, args.seeds):
             print(f"exported {path}")
