@@ -448,7 +448,8 @@ class ContextHerReplayBuffer(HerReplayBuffer):
             assert self.env is not None
             new_goal = self.env.env_method(ENV_RELABEL_METHOD, desired_goal, new_target, indices=[0])[0]
         else:
-            target = new_target[:, None] if desired_goal.ndim == new_target.ndim + 1 else new_target
+            # Windows (batch, K+1, G) exactly when the space carries one: one new target in every step.
+            target = new_target[:, None] if self.window_len is not None else new_target
             return np.broadcast_to(target, desired_goal.shape).astype(desired_goal.dtype, copy=True)
         new_goal = np.asarray(new_goal, dtype=desired_goal.dtype)
         if new_goal.shape != desired_goal.shape:

@@ -10,7 +10,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_conther.wrappers import check_goal_space
+from sb3_conther.wrappers import check_goal_space, window_len_of
 
 
 def one_query_attention(q: th.Tensor, k: th.Tensor, v: th.Tensor, n_heads: int) -> th.Tensor:
@@ -239,7 +239,7 @@ def window_shape(observation_space: spaces.Space, what: str = "TransformerTD3Pol
             f"{what} needs 'observation' and 'desired_goal' both of shape (dim,) (no window) or both (K+1, dim) "
             f"(a ContextWindowWrapper window), got {shapes}."
         )
-    if len(obs_space.shape) == 1:
+    if window_len_of(space) is None:  # the one definition of a window (sb3_conther.wrappers)
         return 1, obs_space.shape[0], goal_space.shape[0]
     if obs_space.shape[0] != goal_space.shape[0]:
         raise ValueError(
