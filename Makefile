@@ -9,8 +9,12 @@ BIN := $(VENV)/bin
 $(BIN)/.installed: setup.cfg pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
+	# torch 2.13 declares setuptools>=77.0.3; a fresh venv of CPython 3.11 has 65, which pip check reports.
+	$(BIN)/pip install -q --upgrade "setuptools>=77.0.3"
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e ".[tests]"
+	# The declared ranges fit together (setup.cfg): every installed package's requirements are met.
+	$(BIN)/pip check
 	touch $@
 
 setup: $(BIN)/.installed
