@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
 from stable_baselines3 import DDPG, DQN, SAC, TD3
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.envs import BitFlippingEnv
@@ -43,6 +44,30 @@ def small(model_class: type, env: Any, **kwargs: Any) -> Any:
     return model_class("MultiInputPolicy", env, **settings)
 
 
+def checked_batch(buffer: ContextHerReplayBuffer, env: BitFlippingEnv, size: int = 64) -> Any:
+    """
+    A sampled batch whose shapes are the env's and whose rewards are recomputed here, independently.
+
+    BitFlippingEnv pays 0 when the achieved bits equal the desired ones and -1 otherwise (vectors
+    or images alike); a relabelled row must be paid for its new goal.
+    """
+    np.random.seed(1)
+    data = buffer.sample(size)
+    for part in (data.observations, data.next_observations):
+        for key, subspace in env.observation_space.spaces.items():
+            assert tuple(part[key].shape) == (size, *subspace.shape), key
+    action_shape = (size, 1) if isinstance(env.action_space, spaces.Discrete) else (size, env.action_space.shape[0])
+    assert tuple(data.actions.shape) == action_shape
+    achieved = data.next_observations["achieved_goal"].cpu().numpy().reshape(size, -1)
+    desired = data.observations["desired_goal"].cpu().numpy().reshape(size, -1)
+    np.testing.assert_array_equal(data.rewards.cpu().numpy().ravel(), -np.any(achieved != desired, axis=1).astype(np.float32))
+    # The relabelled goal is the same at t and t+1 (it is one target for the transition).
+    np.testing.assert_array_equal(data.observations["desired_goal"].cpu(), data.next_observations["desired_goal"].cpu())
+    # Relabelling happened: with n_sampled_goal=2, 2 of 3 rows carry an achieved goal, so some pay 0.
+    assert 0 < int((data.rewards == 0).sum()) < size
+    return data
+
+
 @pytest.mark.parametrize("model_class", [SAC, TD3, DDPG, DQN])
 @pytest.mark.parametrize("image", [False, True])
 def test_algorithms_and_goal_types(model_class: type, image: bool) -> None:
@@ -50,13 +75,24 @@ def test_algorithms_and_goal_types(model_class: type, image: bool) -> None:
     model = small(model_class, make_vec_env(env_fn, 1), replay_buffer_kwargs=dict(n_sampled_goal=2, copy_info_dict=True))
     assert model.replay_buffer.window_len is None
     model.learn(120)
-    evaluate_policy(model, Monitor(env_fn()), n_eval_episodes=2)
+    checked_batch(model.replay_buffer, env_fn())
+    _, lengths = evaluate_policy(model, Monitor(env_fn()), n_eval_episodes=2, return_episode_rewards=True)
+    assert all(1 <= n <= 4 for n in lengths)  # BitFlippingEnv(n_bits=4) ends after at most 4 steps
 
 
 def test_subprocess_envs() -> None:
     env = make_vec_env(bit_env(), n_envs=2, vec_env_cls=SubprocVecEnv)
     try:
-        small(TD3, env).learn(120)
+        model = small(TD3, env)
+        model.learn(120)
+        buffer = model.replay_buffer
+        # Both env columns were stored, 60 steps each, in episodes of at most n_bits steps.
+        assert buffer.pos == 60
+        for column in (0, 1):
+            lengths = buffer.ep_length[: buffer.pos, column]
+            assert lengths.max() <= 4 and (lengths > 0).sum() > 50
+        # Rewards of relabelled rows come from the subprocess envs' compute_reward: recomputed here.
+        checked_batch(buffer, bit_env()())
     finally:
         env.close()
 
@@ -66,9 +102,30 @@ def test_subprocess_envs() -> None:
     ["final", "episode", "future", "next", *GoalSelectionStrategy, GoalStrategy.NEXT],
 )
 def test_every_strategy(strategy: Any) -> None:
+    """Each strategy draws the new goal from its own part of the episode (next_observations' achieved goals)."""
     model = small(SAC, make_vec_env(bit_env(), 2), replay_buffer_kwargs=dict(goal_selection_strategy=strategy))
-    assert model.replay_buffer.goal_selection_strategy == GoalStrategy.parse(strategy)
+    parsed = GoalStrategy.parse(strategy)
+    assert model.replay_buffer.goal_selection_strategy == parsed
     model.learn(120)
+    buffer = model.replay_buffer
+    checked_batch(buffer, bit_env()())
+    rows, columns = np.nonzero(buffer.ep_length[: buffer.pos] > 0)
+    np.random.seed(2)
+    goals = buffer._sample_goals(rows, columns)
+    achieved = buffer.next_observations["achieved_goal"]
+    for row, column, goal in zip(rows, columns, goals, strict=True):
+        start, length = buffer.ep_start[row, column], buffer.ep_length[row, column]
+        t = row - start
+        allowed = {
+            GoalStrategy.FINAL: [length - 1],
+            GoalStrategy.NEXT: [t],  # next_observations[t] is step t+1
+            GoalStrategy.FUTURE: range(t, length),
+            GoalStrategy.EPISODE: range(length),
+        }[parsed]
+        assert any(np.array_equal(goal, achieved[start + i, column]) for i in allowed), (row, column, parsed)
+    if parsed == GoalStrategy.FINAL:
+        ends = buffer.ep_start[rows, columns] + buffer.ep_length[rows, columns] - 1
+        np.testing.assert_array_equal(goals, achieved[ends, columns])
 
 
 @pytest.mark.parametrize("model_class", [TD3, DQN])
