@@ -6,14 +6,14 @@ BIN := $(VENV)/bin
 
 .PHONY: setup test test-slow lint type train reproduce compare relabel-fix dynamics-check diagnose bench pictures clean
 
+# setuptools: torch 2.13 declares setuptools>=77.0.3 and a fresh CPython 3.11 venv has 65, which pip check
+# would report. pip check last: the ranges declared in setup.cfg fit together, every requirement is met.
 $(BIN)/.installed: setup.cfg pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	# torch 2.13 declares setuptools>=77.0.3; a fresh venv of CPython 3.11 has 65, which pip check reports.
 	$(BIN)/pip install -q --upgrade "setuptools>=77.0.3"
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e ".[tests]"
-	# The declared ranges fit together (setup.cfg): every installed package's requirements are met.
 	$(BIN)/pip check
 	touch $@
 
