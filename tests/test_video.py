@@ -70,3 +70,20 @@ def test_record_video_of_a_windowed_model(tmp_path: Path, env_id: str) -> None:
     assert frames.shape == (STEPS, SIZE, SIZE, 3)
     # The arm (and the trajectory tasks' target) moves: the first and the last frame differ.
     assert np.abs(frames[0].astype(int) - frames[-1].astype(int)).mean() > 0.5
+
+
+@pytest.mark.slow  # 50 s here: a training run and a film; test_record_video_of_a_windowed_model covers the recorder
+def test_compare_video_films_the_finished_run(tmp_path: Path) -> None:
+    """`compare --video N` (what `make train` passes): one MP4 per finished run, of the env's full frame size."""
+    out = tmp_path / "runs"
+    command = [sys.executable, "-m", "sb3_conther.compare", "--env", "UR3Reach-v0", "--variants", "conther_v1"]
+    command += ["--seeds", "0", "--epochs", "1", "--episodes-per-epoch", "1", "--eval-episodes", "1"]
+    command += ["--buffer-size", "500", "--out", str(out), "--video", str(STEPS)]
+    result = subprocess.run(command, capture_output=True, text=True, env=ENV, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    (path,) = (out / "videos" / "conther_v1_seed_0").glob("*.mp4")
+    assert f"video: {path}" in result.stdout
+    reader = imageio_ffmpeg.read_frames(str(path))
+    meta = next(reader)
+    assert meta["size"] == (480, 480)  # the UR3 envs' default frame
+    assert sum(1 for _ in reader) == STEPS  # as in the record_video test above
