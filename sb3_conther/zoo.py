@@ -33,8 +33,10 @@ CONTEXT_LENS = (2, 4, 6, 8, 10)
 #: CONTHER's own constructor arguments; a YAML run with ``--algo td3`` (or ddpg) leaves them out.
 CONTHER_ONLY_KEYS = ("action_l2", "actor_q", "target_update")
 HEAD_ARCHS = {"small": [64, 64, 64], "medium": [128, 128, 128], "big": [256, 256, 256], "verybig": [512, 512, 512]}
+#: The transformer settings the search tunes (policy_kwargs of TransformerTD3Policy).
+TUNED_TRANSFORMER_SETTINGS = ("d_model", "n_heads", "n_layers", "ff_dim", "gated")
 #: Trial parameters that only a context trial has: they tell its params from rl_zoo3's own samplers'.
-TRANSFORMER_KEYS = frozenset({"d_model", "n_heads", "n_layers", "ff_dim", "gated", "context_len"})
+TRANSFORMER_KEYS = frozenset({*TUNED_TRANSFORMER_SETTINGS, "context_len"})
 #: The nested settings a trial refines rather than replaces (rl_zoo3 would replace them whole).
 NESTED_KEYS = ("policy_kwargs", "replay_buffer_kwargs")
 
@@ -86,7 +88,7 @@ def convert_context_params(params: dict[str, Any]) -> dict[str, Any]:
             out["batch_size"] = 2**value
         elif key == "head":
             policy_kwargs["net_arch"] = HEAD_ARCHS[value]
-        elif key in ("d_model", "n_heads", "n_layers", "ff_dim", "gated"):
+        elif key in TUNED_TRANSFORMER_SETTINGS:
             policy_kwargs[key] = value
         elif key in ("n_sampled_goal", "goal_selection_strategy"):
             buffer_kwargs[key] = value
@@ -125,7 +127,7 @@ def _resolve_buffer_class(value: Any) -> Any:
 
     rl_zoo3 evaluates the string in exp_manager's globals (exp_manager.py:480), where only its own
     imports are names: a dotted path (``sb3_conther.ContextHerReplayBuffer``) goes through its
-    ``get_class_by_name`` instead, and a bare sb3_conther name (0.2.0's YAML files) through the
+    ``get_class_by_name`` instead, and a bare sb3_conther name (the YAML files before 0.2.0) through the
     package's ``__all__``. Anything else is left to rl_zoo3 (``HerReplayBuffer``, ``dict(...)``).
     """
     from rl_zoo3.utils import get_class_by_name
