@@ -17,6 +17,7 @@ from __future__ import annotations
 import os
 import runpy
 import sys
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -200,7 +201,8 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
             if isinstance(base, str):
                 base = eval(base, vars(exp_manager))  # as rl_zoo3 itself reads it (exp_manager.py:480)
             hyperparams[key] = saved[key] = {**base, **trial_value}
-        return hyperparams, dict(sorted(saved.items()))
+        # An OrderedDict sorted by key, as rl_zoo3 builds it: config.yml comes out as rl_zoo3 writes it.
+        return hyperparams, OrderedDict(sorted(saved.items()))
 
     def load_trial(self, storage: str, study_name: str, trial_id: int | None = None, convert: bool = True) -> dict[str, Any]:
         params = super().load_trial(storage, study_name, trial_id, convert)
