@@ -16,7 +16,7 @@ UR3Reach-v0: &reach
   env_wrapper:
     - sb3_conther.ContextWindowWrapper:
         context_len: 6
-  replay_buffer_class: ContextHerReplayBuffer
+  replay_buffer_class: sb3_conther.ContextHerReplayBuffer
   replay_buffer_kwargs: "dict(n_sampled_goal=4, goal_selection_strategy='future')"
   monitor_kwargs: "dict(info_keywords=('is_success',))"
   buffer_size: 1000000
@@ -59,7 +59,7 @@ FetchReach-v4:
   env_wrapper:
     - sb3_conther.ContextWindowWrapper:
         context_len: 6
-  replay_buffer_class: ContextHerReplayBuffer
+  replay_buffer_class: sb3_conther.ContextHerReplayBuffer
   replay_buffer_kwargs: "dict(n_sampled_goal=4, goal_selection_strategy='future')"
   buffer_size: 1000000
   ent_coef: auto

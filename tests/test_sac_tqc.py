@@ -258,7 +258,7 @@ def test_yaml_entries_build_models(algo: str) -> None:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from sb3_conther.callbacks import EpochEvalCallback
-    from sb3_conther.zoo import register
+    from sb3_conther.zoo import _resolve_buffer_class, register
 
     register()
     with open(ROOT / "hyperparams" / f"{algo}_context.yml") as file:
@@ -266,10 +266,10 @@ def test_yaml_entries_build_models(algo: str) -> None:
     assert set(config) == {"UR3Reach-v0", "UR3Sinusoid-v0", "UR3Circle-v0", "UR3Spiral-v0", "FetchReach-v4"}
     for env_id, params in config.items():
         assert params["policy"] == "ContextTransformerPolicy" and "use_sde" not in params
-        kwargs = {
-            key: eval(params[key], vars(exp_manager))
-            for key in ("policy_kwargs", "replay_buffer_class", "replay_buffer_kwargs")
-        }
+        kwargs = {key: eval(params[key], vars(exp_manager)) for key in ("policy_kwargs", "replay_buffer_kwargs")}
+        # A dotted path, resolved as ContextExperimentManager resolves it.
+        assert params["replay_buffer_class"] == "sb3_conther.ContextHerReplayBuffer"
+        kwargs["replay_buffer_class"] = _resolve_buffer_class(params["replay_buffer_class"])
         assert (
             kwargs["replay_buffer_class"] is ContextHerReplayBuffer and kwargs["replay_buffer_kwargs"]["n_sampled_goal"] == 4
         )

@@ -19,7 +19,7 @@ from sb3_conther import compare, study
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
-#: A tiny budget of the real protocol and of the networks: epochs of 2 training episodes (50 steps, 2
+#: A tiny budget of the real protocol: epochs of 2 training episodes (50 steps, 2
 #: gradient steps after each), 1 validation episode per epoch.
 TINY = {
     "episodes_per_epoch": 2,
@@ -30,7 +30,6 @@ TINY = {
         "gradient_steps:2",
         "learning_starts:10",
         "buffer_size:4000",
-        "policy_kwargs:dict(concat_last_step=True, net_arch=[32, 32])",
     ],
 }
 
@@ -86,23 +85,24 @@ def test_study_file_mistakes_say_what_to_change(tmp_path: Path) -> None:
 
 
 def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
-    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1", "td3_her"], "seeds": [0]}]
+    # CONTHER-v1 (--algo conther) and SB3's own TD3 + HerReplayBuffer (--algo td3), side by side.
+    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1", "sb3_td3_her"], "seeds": [0]}]
     spec = write_study(tmp_path, "grid", groups, 2)
     runs = tmp_path / "runs"
     out = cli("run", str(spec), "--runs", str(runs), "--workers", "2", "--heartbeat", "2")
     assert "2 of 2 runs finished" in out.stdout
     results = tmp_path / "results" / "UR3Reach-v0"
-    for variant in ("conther_v1", "td3_her"):
+    for variant in ("conther_v1", "sb3_td3_her"):
         rows = list(csv.DictReader(open(results / variant / "seed_0.csv")))
         assert [row["epoch"] for row in rows] == ["1", "2"]
         assert [row["episodes"] for row in rows] == ["2", "4"]
         compute = json.loads((results / variant / "seed_0.json").read_text())
         assert compute["wall_s"] > 0 and compute["matmul_gflops"] > 0
     states = trial_states(spec, f"sqlite:///{(runs / 'grid' / 'study.db').resolve()}")
-    assert states == {"UR3Reach-v0/conther_v1/seed_0": ["COMPLETE"], "UR3Reach-v0/td3_her/seed_0": ["COMPLETE"]}
+    assert states == {"UR3Reach-v0/conther_v1/seed_0": ["COMPLETE"], "UR3Reach-v0/sb3_td3_her/seed_0": ["COMPLETE"]}
     # The table is the CSVs': recompute the paper's metric by hand.
     summary = (tmp_path / "results" / "summary.md").read_text()
-    for variant, label in (("conther_v1", "CONTHER-v1"), ("td3_her", "TD3+HER")):
+    for variant, label in (("conther_v1", "CONTHER-v1"), ("sb3_td3_her", "SB3 TD3+HER (MultiInputPolicy)")):
         values = compare.read_epochs(results / variant / "seed_0.csv")
         line = next(line for line in summary.splitlines() if line.startswith(f"| {label} |"))
         assert f"| {np.mean(values['success_rate']):.3f} |" in line
@@ -180,3 +180,27 @@ def test_committed_results_match_the_published_tables() -> None:
             assert table_line in published, f"{loaded.name}: docs/results.md lacks {table_line!r}; run `study report --docs`"
         checked += 1
     assert checked >= 1, "docs/results.md publishes no study block"
+
+
+def test_sb3_td3_her_is_sb3_alone_on_the_same_protocol() -> None:
+    """hyperparams/sb3_td3_her.yml: SB3's MultiInputPolicy and HerReplayBuffer, otherwise td3_her.yml's settings."""
+    import rl_zoo3.exp_manager as exp_manager
+    from stable_baselines3 import HerReplayBuffer
+
+    def load(name: str) -> dict:
+        with open(ROOT / "hyperparams" / f"{name}.yml") as file:
+            return yaml.load(file, Loader=yaml.UnsafeLoader)
+
+    mine, theirs = load("sb3_td3_her"), load("td3_her")
+    assert set(mine) == set(theirs)
+    for env_id, params in mine.items():
+        assert params["policy"] == "MultiInputPolicy" and "env_wrapper" not in params
+        assert eval(params["policy_kwargs"], vars(exp_manager)) == {"net_arch": [256, 256, 256]}
+        assert eval(params["replay_buffer_class"], vars(exp_manager)) is HerReplayBuffer  # rl_zoo3's own eval
+        assert eval(params["replay_buffer_kwargs"]) == {"n_sampled_goal": 4, "goal_selection_strategy": "future"}
+        # Everything but the policy, the buffer and CONTHER's own keys is the TD3+HER variant's.
+        skip = {"policy", "policy_kwargs", "replay_buffer_class", "replay_buffer_kwargs", "target_update"}
+        assert {k: v for k, v in params.items() if k not in skip} == {
+            k: v for k, v in theirs[env_id].items() if k not in skip
+        }, env_id
+    assert study.VARIANT_ALGOS["sb3_td3_her"] == "td3"

@@ -42,8 +42,10 @@ def test_yaml_files_resolve() -> None:
     from rl_zoo3.utils import get_callback_list, get_wrapper_class
 
     register()
-    # The variants' files; sac_context.yml and tqc_context.yml are checked in tests/test_sac_tqc.py.
-    assert {p.stem for p in HYPERPARAMS.glob("*.yml")} - {"sac_context", "tqc_context"} == set(VARIANTS)
+    # The variants' files; sac_context.yml and tqc_context.yml are checked in tests/test_sac_tqc.py,
+    # sb3_td3_her.yml (SB3's own TD3 + HER, for the studies) in tests/test_study.py.
+    others = {"sac_context", "tqc_context", "sb3_td3_her"}
+    assert {p.stem for p in HYPERPARAMS.glob("*.yml")} - others == set(VARIANTS)
     for path in (HYPERPARAMS / f"{name}.yml" for name in VARIANTS):
         with open(path) as file:
             config = yaml.load(file, Loader=yaml.UnsafeLoader)
