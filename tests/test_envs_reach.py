@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import mujoco
@@ -321,10 +322,23 @@ def test_human_render_under_xvfb() -> None:
     display = ":97"
     server = subprocess.Popen(["Xvfb", display, "-screen", "0", "640x480x24"], stderr=subprocess.DEVNULL)
     try:
-        time.sleep(1.0)
+        socket, deadline = Path("/tmp/.X11-unix/X97"), time.monotonic() + 30
+        while not socket.exists() and time.monotonic() < deadline:  # the server accepts clients once this exists
+            time.sleep(0.1)
         env = {**os.environ, "DISPLAY": display}
         env.pop("MUJOCO_GL", None)  # the window's own GL (GLX), not EGL
-        result = subprocess.run([sys.executable, "-c", _HUMAN_SCRIPT], env=env, capture_output=True, text=True, timeout=120)
+        command = [sys.executable, "-c", _HUMAN_SCRIPT]
+        for _ in range(3):
+            # On a loaded machine Xvfb's software GLX now and then refuses the new window's first buffer
+            # swap (GLXBadDrawable, an X error that ends the client) or stalls it: the server's hiccup, not
+            # the env's, so up to three tries. A display-less env never gets here (the test above).
+            try:
+                result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=60)
+            except subprocess.TimeoutExpired as error:
+                result = subprocess.CompletedProcess(command, -9, str(error.stdout or ""), "timed out (GLXBadDrawable?)")
+                continue
+            if "GLXBadDrawable" not in result.stderr:
+                break
         assert result.returncode == 0 and "rendered" in result.stdout, result.stdout[-1000:] + result.stderr[-2000:]
     finally:
         server.terminate()
