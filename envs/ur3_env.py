@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 from importlib import resources
 from typing import Any, ClassVar, SupportsFloat
 
@@ -189,6 +190,7 @@ class MujocoUR3Env(GoalEnv):
         )
         self._renderer: mujoco.Renderer | None = None
         self._viewer: Any = None
+        self._viewer_threads: list[threading.Thread] = []
 
     # ----------------------------------------------------------------- frames
     def world_to_robot(self, points: np.ndarray) -> np.ndarray:
@@ -276,7 +278,10 @@ class MujocoUR3Env(GoalEnv):
                 _check_display()
                 from mujoco import viewer  # needs a display: imported only when a window is asked for
 
+                before = set(threading.enumerate())
                 self._viewer = viewer.launch_passive(self.model, self.data)
+                # The window lives in a daemon thread of MuJoCo's; close() joins it (see there).
+                self._viewer_threads = [t for t in threading.enumerate() if t not in before]
             self._viewer.sync()
         return None
 
@@ -285,8 +290,14 @@ class MujocoUR3Env(GoalEnv):
             self._renderer.close()
             self._renderer = None
         if self._viewer is not None:
+            # The passive viewer's close() only asks its thread to stop. Left running, that thread still
+            # tears down its GL context while the interpreter exits and GLFW's atexit terminate runs:
+            # a segfault after the script's last line, now and then. Waiting for it makes close() final.
             self._viewer.close()
             self._viewer = None
+            for thread in self._viewer_threads:
+                thread.join(timeout=30)
+            self._viewer_threads = []
 
     # ------------------------------------------------------- template methods
     def _check_action(self, action: Any) -> np.ndarray:

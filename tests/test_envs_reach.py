@@ -295,6 +295,7 @@ def test_rgb_array_render() -> None:
 
 
 _HUMAN_SCRIPT = """
+import threading
 import gymnasium as gym
 import conther_envs
 env = gym.make("UR3Reach-v0", render_mode="human")
@@ -305,7 +306,7 @@ except RuntimeError as error:
 else:
     env.step(env.action_space.sample())
     env.close()
-    print("rendered")
+    print("rendered; threads left after close:", threading.active_count() - 1)
 """
 
 
@@ -340,6 +341,8 @@ def test_human_render_under_xvfb() -> None:
             if "GLXBadDrawable" not in result.stderr:
                 break
         assert result.returncode == 0 and "rendered" in result.stdout, result.stdout[-1000:] + result.stderr[-2000:]
+        # close() waits for MuJoCo's viewer thread; one still running at exit crashed the process (SIGSEGV).
+        assert "threads left after close: 0" in result.stdout, result.stdout[-1000:]
     finally:
         server.terminate()
         server.wait()
