@@ -132,12 +132,16 @@ class Study:
             task = str(group["task"])
             epochs = group.get("epochs", self.epochs) or compare.PAPER_EPOCHS.get(task, 20)
             env_kwargs = tuple(sorted((group.get("env_kwargs") or {}).items()))
-            for variant in group.get("variants", ["conther_v1", "td3_her"]):
+            variants = list(group.get("variants", ["conther_v1", "td3_her"]))
+            for variant in variants:
                 if not (self.hyperparams / f"{variant}.yml").is_file():
                     found = sorted(p.stem for p in self.hyperparams.glob("*.yml"))
                     raise ValueError(f"{where}: no hyperparams/{variant}.yml for variant '{variant}'; variants: {found}")
-                algo = str(group.get("algo", VARIANT_ALGOS.get(variant, "conther")))
-                for seed in group.get("seeds", [0, 1, 2]):
+            # Seed-major: the queue runs every variant at a seed before the next seed, so that a study
+            # stopped part-way compares all its variants on the same seeds (in the file's variant order).
+            for seed in group.get("seeds", [0, 1, 2]):
+                for variant in variants:
+                    algo = str(group.get("algo", VARIANT_ALGOS.get(variant, "conther")))
                     cells.append(Cell(str(group.get("name", task)), task, variant, int(seed), algo, int(epochs), env_kwargs))
         keys = [cell.key for cell in cells]
         repeated = sorted({key for key in keys if keys.count(key) > 1})

@@ -82,6 +82,11 @@ def test_study_file_mistakes_say_what_to_change(tmp_path: Path) -> None:
     cells = study.Study.load(spec).cells()
     assert [c.key for c in cells] == ["ideal/conther_v1/seed_0", "UR3Reach-v0/conther_v1/seed_0"]
     assert cells[0].env_kwargs == (("max_joint_acceleration", None),) and cells[1].env_kwargs == ()
+    # The queue is seed-major, in the file's variant order: a half-run study has all variants at seed 0.
+    grid = {**good, "variants": ["td3_her", "conther_v1"], "seeds": [1, 0]}
+    keys = [c.key for c in study.Study.load(write_study(tmp_path, "s", [grid], 2)).cells()]
+    assert keys == [f"UR3Reach-v0/{v}/seed_{s}" for s in (1, 0) for v in ("td3_her", "conther_v1")]
+    assert [c.algo for c in study.Study.load(write_study(tmp_path, "s", [{**grid, "variants": ["sb3_td3_her"]}], 2)).cells()] == ["td3"] * 2
 
 
 def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
