@@ -484,3 +484,28 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         state["_relabel_fn"] = None  # resolved again from relabel_goal after loading
         state["_env_relabel"] = None  # asked again of the env given to set_env
         return state
+
+
+def check_replay_buffer_class(buffer_class: type | None, observation_space: spaces.Space) -> None:
+    """
+    Raise a ValueError that says what to change if a plain HER buffer is given windowed observations.
+
+    SB3's HerReplayBuffer relabels ``desired_goal`` with a single achieved goal, which cannot fill a
+    window: left alone, the mismatch surfaces at the first gradient step as a torch shape error deep
+    inside ``HerReplayBuffer.sample``. Non-HER buffers and any ContextHerReplayBuffer pass.
+
+    :param buffer_class: The algorithm's ``replay_buffer_class`` (None: SB3 picks a non-HER buffer).
+    :param observation_space: The algorithm's observation space.
+    """
+    if (
+        isinstance(buffer_class, type)
+        and issubclass(buffer_class, HerReplayBuffer)
+        and not issubclass(buffer_class, ContextHerReplayBuffer)
+        and window_len_of(observation_space) is not None
+    ):
+        assert isinstance(observation_space, spaces.Dict)
+        raise ValueError(
+            f"The observations carry a context window (desired_goal {observation_space['desired_goal'].shape}, "
+            f"achieved_goal {observation_space['achieved_goal'].shape}), which {buffer_class.__name__} cannot "
+            "relabel: use sb3_conther.ContextHerReplayBuffer as replay_buffer_class."
+        )

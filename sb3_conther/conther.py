@@ -9,7 +9,6 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3 import HerReplayBuffer
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
@@ -224,21 +223,9 @@ class CONTHER(TD3):
 
     def _check_replay_buffer_class(self) -> None:
         # Imported here: the buffer module is another component, and may import this one's neighbours.
-        from sb3_conther.buffers import ContextHerReplayBuffer
+        from sb3_conther.buffers import check_replay_buffer_class
 
-        buffer_class, space = self.replay_buffer_class, self.observation_space
-        if (
-            isinstance(space, spaces.Dict)
-            and window_len_of(space) is not None
-            and buffer_class is not None
-            and issubclass(buffer_class, HerReplayBuffer)
-            and not issubclass(buffer_class, ContextHerReplayBuffer)
-        ):
-            raise ValueError(
-                f"The observations carry a context window (desired_goal {space['desired_goal'].shape}, "
-                f"achieved_goal {space['achieved_goal'].shape}), which {buffer_class.__name__} cannot "
-                "relabel: use sb3_conther.ContextHerReplayBuffer as replay_buffer_class."
-            )
+        check_replay_buffer_class(self.replay_buffer_class, self.observation_space)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         check_context_len(self.observation_space, env.observation_space)

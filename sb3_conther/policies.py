@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import re
+import sys
 from typing import Any
 
 import torch as th
@@ -22,6 +23,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 
+from sb3_conther.buffers import check_replay_buffer_class
 from sb3_conther.torch_layers import (
     ContextTransformerExtractor,
     StackedLinear,
@@ -415,6 +417,30 @@ class BatchedContextCritic(ContextCritic):
         return self._q_values(encoded, last_step, actions, first, frozen=True)[0]
 
 
+def _algorithm_being_set_up(depth: int = 8) -> Any:
+    """
+    The SB3 algorithm whose ``_setup_model`` is building this policy, if one is (else None).
+
+    ``OffPolicyAlgorithm._setup_model`` chooses the replay buffer class and then builds the policy,
+    passing it only spaces and a schedule; no hook lies between the two. A windowed space under SB3's
+    plain HerReplayBuffer would otherwise fail at the first gradient step, inside
+    ``HerReplayBuffer.sample`` (for SB3's TD3 and SAC and sb3-contrib's TQC alike: CONTHER checks in
+    its own ``_setup_model``). So the policy looks up the few frames to the algorithm that is
+    constructing it and checks its buffer class there, before any env step is taken.
+    """
+    from stable_baselines3.common.base_class import BaseAlgorithm
+
+    frame = sys._getframe(1)
+    for _ in range(depth):
+        frame = frame.f_back  # type: ignore[assignment]
+        if frame is None:
+            return None
+        owner = frame.f_locals.get("self")
+        if isinstance(owner, BaseAlgorithm):
+            return owner
+    return None
+
+
 class ContextPolicyMixin(BasePolicy):
     """
     What the context window changes in an SB3 actor-critic policy, written once for TD3, SAC and TQC.
@@ -465,6 +491,9 @@ class ContextPolicyMixin(BasePolicy):
             )
         self.settings = TransformerSettings.from_kwargs(transformer, what=name)
         self.batched_critics = batched_critics
+        algorithm = _algorithm_being_set_up()
+        if algorithm is not None:
+            check_replay_buffer_class(getattr(algorithm, "replay_buffer_class", None), observation_space)
         if optimizer_class is th.optim.Adam and not {"fused", "foreach"} & set(optimizer_kwargs or {}):
             # One fused kernel for all parameters instead of Adam's per-tensor Python loop: the same
             # update to float rounding, about 9 % of a CONTHER gradient step saved on 2 CPU cores.

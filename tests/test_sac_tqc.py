@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch as th
 from sb3_contrib import TQC
-from stable_baselines3 import SAC
+from stable_baselines3 import SAC, TD3, HerReplayBuffer
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_conther import ContextHerReplayBuffer, ContextWindowWrapper, TransformerSACPolicy, TransformerTQCPolicy
@@ -293,3 +293,17 @@ def test_yaml_entries_build_models(algo: str) -> None:
             replay_buffer_kwargs=kwargs["replay_buffer_kwargs"],
         )
         assert model.policy.settings.concat_last_step
+
+
+@pytest.mark.parametrize("algo_class", [SAC, TQC, TD3], ids=["sac", "tqc", "td3"])
+def test_windowed_space_with_plain_her_buffer_is_refused_at_construction(algo_class: type[BaseAlgorithm]) -> None:
+    # Without the check this fails only at the first gradient step, inside HerReplayBuffer.sample
+    # ("Tensors must have same number of dimensions: got 3 and 2").
+    kwargs: dict[str, Any] = dict(FAST, replay_buffer_class=HerReplayBuffer)
+    refused = r"desired_goal \(4, 2\).*HerReplayBuffer cannot relabel: use sb3_conther\.ContextHerReplayBuffer"
+    with pytest.raises(ValueError, match=refused):  # SB3's SAC writes use_sde into policy_kwargs: a copy each
+        algo_class("ContextTransformerPolicy", make_env(3), policy_kwargs=dict(SMALL), **kwargs)
+    # Without a window the plain buffer is right, and trains (the same policy, a window of one).
+    model = algo_class("ContextTransformerPolicy", make_env(None), policy_kwargs=dict(SMALL), **kwargs)
+    model.learn(80)
+    assert type(model.replay_buffer) is HerReplayBuffer and model.replay_buffer.size() == 80

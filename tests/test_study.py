@@ -86,7 +86,9 @@ def test_study_file_mistakes_say_what_to_change(tmp_path: Path) -> None:
     grid = {**good, "variants": ["td3_her", "conther_v1"], "seeds": [1, 0]}
     keys = [c.key for c in study.Study.load(write_study(tmp_path, "s", [grid], 2)).cells()]
     assert keys == [f"UR3Reach-v0/{v}/seed_{s}" for s in (1, 0) for v in ("td3_her", "conther_v1")]
-    assert [c.algo for c in study.Study.load(write_study(tmp_path, "s", [{**grid, "variants": ["sb3_td3_her"]}], 2)).cells()] == ["td3"] * 2
+    assert [
+        c.algo for c in study.Study.load(write_study(tmp_path, "s", [{**grid, "variants": ["sb3_td3_her"]}], 2)).cells()
+    ] == ["td3"] * 2
 
 
 def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
