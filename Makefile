@@ -3,8 +3,9 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
+EXTRAS ?= tests
 
-.PHONY: setup test test-slow lint type train reproduce compare relabel-fix dynamics-check diagnose bench pictures clean
+.PHONY: setup setup-fetch test test-slow lint type train reproduce compare relabel-fix dynamics-check diagnose bench pictures clean
 
 # setuptools: torch 2.13 declares setuptools>=77.0.3 and a fresh CPython 3.11 venv has 65, which pip check
 # would report. pip check last: the ranges declared in setup.cfg fit together, every requirement is met.
@@ -13,11 +14,16 @@ $(BIN)/.installed: setup.cfg pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q --upgrade "setuptools>=77.0.3"
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e ".[tests]"
+	$(BIN)/pip install -q -e ".[$(EXTRAS)]"
 	$(BIN)/pip check
 	touch $@
 
 setup: $(BIN)/.installed
+
+# A second venv for gymnasium-robotics' Fetch tasks (mujoco < 3.12; the UR3 tasks run there too):
+#   .venv-fetch/bin/python -m sb3_conther.study run studies/fetch.yml
+setup-fetch:
+	$(MAKE) setup VENV=.venv-fetch EXTRAS=tests,fetch
 
 test: setup
 	$(BIN)/python -m pytest -n 2 --dist loadfile -q

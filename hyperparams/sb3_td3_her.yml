@@ -41,3 +41,9 @@ UR3Spiral-v0:
   <<: *trajectory
   n_timesteps: 100000  # 20 epochs of 100-step episodes
   gamma: 0.99
+
+# gymnasium-robotics' FetchReach (an external task; its models need mujoco < 3.12: make setup-fetch),
+# under the same protocol: 10 epochs of 50 episodes of 50 steps, gamma 1 - 1/T for T = 50.
+FetchReach-v4:
+  <<: *reach
+  n_timesteps: 25000  # 10 epochs

@@ -49,10 +49,17 @@ import yaml
 from sb3_conther import compare
 
 #: Variants beyond the paper's five, each with the algorithm it runs under.
-EXTRA_VARIANTS = {"sb3_td3_her": "SB3 TD3+HER (MultiInputPolicy)"}
+EXTRA_VARIANTS = {
+    "sb3_td3_her": "SB3 TD3+HER (MultiInputPolicy)",
+    "tqc_context": "TQC + context (K=6)",
+    "sb3_tqc_her": "TQC+HER (MultiInputPolicy)",
+    "sac_context": "SAC + context (K=6)",
+}
 LABELS = {**compare.VARIANTS, **EXTRA_VARIANTS}
 #: Algorithm per variant where it is not CONTHER (the paper's actor loss).
-VARIANT_ALGOS = {"sb3_td3_her": "td3"}
+VARIANT_ALGOS = {"sb3_td3_her": "td3", "tqc_context": "tqc", "sb3_tqc_her": "tqc", "sac_context": "sac"}
+#: Pairs whose difference in the paper's metric each group's table reports when both ran: (ours, baseline).
+PAIRS = (("conther_v1", "td3_her"), ("conther_v1", "sb3_td3_her"), ("tqc_context", "sb3_tqc_her"))
 #: The paper's baselines, against whose mean and best CONTHER-v1's gain is reported (section IV-B).
 PAPER_BASELINES = ("conther_v0", "td3_context", "td3_her", "td3")
 STUDY_KEYS = {"study", "results", "epochs", "episodes_per_epoch", "eval_episodes", "hyperparams", "overrides", "groups"}
@@ -385,39 +392,37 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
             cells.append(f"not by epoch {epochs} (0/{len(to)})")
         seeds = ", ".join(str(seed) for seed in sorted(runs))
         lines.append(f"| {LABELS.get(variant, variant)} | {len(runs)} ({seeds}) | " + " | ".join(cells) + " |")
-    if "conther_v1" in per_variant:
+    gains = []
+    baselines = [b for b in PAPER_BASELINES if b in per_variant]
+    if "conther_v1" in per_variant and len(baselines) > 1:
         v1 = per_variant["conther_v1"]["success"]
-        gains = []
-        baselines = [b for b in PAPER_BASELINES if b in per_variant]
-        if len(baselines) > 1:
-            others = [per_variant[b]["success"] for b in baselines]
+        others = [per_variant[b]["success"] for b in baselines]
 
-            def over_mean(first: np.ndarray, *rest: np.ndarray, axis: int = -1) -> np.ndarray:
-                return 100 * (np.mean(first, axis=axis) - np.mean([np.mean(r, axis=axis) for r in rest], axis=0))
+        def over_mean(first: np.ndarray, *rest: np.ndarray, axis: int = -1) -> np.ndarray:
+            return 100 * (np.mean(first, axis=axis) - np.mean([np.mean(r, axis=axis) for r in rest], axis=0))
 
-            gain = float(over_mean(v1, *others))
-            numbers["gain_over_mean_pp"] = gain
-            names = ", ".join(LABELS[b] for b in baselines)
-            gains.append(
-                f"- CONTHER-v1 over the mean of {names}: "
-                f"{_fmt(gain, *bootstrap_interval([v1, *others], over_mean), 1, True)} pp (paper: +38.46)"
-            )
-        for other in ("td3_her", "sb3_td3_her"):
-            if other in per_variant:
+        gain = float(over_mean(v1, *others))
+        numbers["gain_over_mean_pp"] = gain
+        names = ", ".join(LABELS[b] for b in baselines)
+        gains.append(
+            f"- CONTHER-v1 over the mean of {names}: "
+            f"{_fmt(gain, *bootstrap_interval([v1, *others], over_mean), 1, True)} pp (paper: +38.46)"
+        )
 
-                def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
-                    return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
+    def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+        return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
 
-                b = per_variant[other]["success"]
-                gain = float(diff(v1, b))
-                numbers[f"gain_over_{other}_pp"] = gain
-                paper = " (paper: +28.21)" if other == "td3_her" else ""
-                gains.append(
-                    f"- CONTHER-v1 over {LABELS[other]}: {_fmt(gain, *bootstrap_interval([v1, b], diff), 1, True)} pp{paper}"
-                )
-        if gains:
-            title = "Gain in success rate (paper's metric), percentage points [95 % bootstrap interval over seeds]:"
-            lines += ["", title, "", *gains]
+    for ours, other in PAIRS:
+        if ours in per_variant and other in per_variant:
+            a, b = per_variant[ours]["success"], per_variant[other]["success"]
+            gain = float(diff(a, b))
+            numbers["gain_over_" + other + "_pp" if ours == "conther_v1" else f"gain_{ours}_over_{other}_pp"] = gain
+            paper = " (paper: +28.21)" if (ours, other) == ("conther_v1", "td3_her") else ""
+            interval = _fmt(gain, *bootstrap_interval([a, b], diff), 1, True)
+            gains.append(f"- {LABELS[ours]} over {LABELS[other]}: {interval} pp{paper}")
+    if gains:
+        title = "Gain in success rate (paper's metric), percentage points [95 % bootstrap interval over seeds]:"
+        lines += ["", title, "", *gains]
     if partial:
         lines += ["", f"Not in the table (unfinished): {', '.join(partial)}."]
     declared = [c for c in study.cells() if c.group == group]

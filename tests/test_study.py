@@ -211,3 +211,31 @@ def test_sb3_td3_her_is_sb3_alone_on_the_same_protocol() -> None:
             k: v for k, v in theirs[env_id].items() if k not in skip
         }, env_id
     assert study.VARIANT_ALGOS["sb3_td3_her"] == "td3"
+
+
+def test_sb3_tqc_her_differs_from_tqc_context_only_in_policy_and_buffer() -> None:
+    """hyperparams/sb3_tqc_her.yml, the TQC learning check's baseline (studies/tqc.yml)."""
+    import rl_zoo3.exp_manager as exp_manager
+    from stable_baselines3 import HerReplayBuffer
+
+    def load(name: str) -> dict:
+        with open(ROOT / "hyperparams" / f"{name}.yml") as file:
+            return yaml.load(file, Loader=yaml.UnsafeLoader)
+
+    mine, theirs = load("sb3_tqc_her"), load("tqc_context")
+    tasks = {c.task for c in study.Study.load(ROOT / "studies" / "tqc.yml").cells()}
+    assert tasks == {"UR3Reach-v0", "FetchReach-v4"} and tasks <= set(mine) and tasks <= set(theirs)
+    for env_id in tasks:
+        params, context = mine[env_id], theirs[env_id]
+        assert params["policy"] == "MultiInputPolicy" and "env_wrapper" not in params
+        assert eval(params["replay_buffer_class"], vars(exp_manager)) is HerReplayBuffer
+        assert context["replay_buffer_class"] == "sb3_conther.ContextHerReplayBuffer"
+        # The same network sizes; the context policy's own settings (concat_last_step) aside.
+        ours = eval(context["policy_kwargs"], vars(exp_manager))
+        ours.pop("concat_last_step", None)
+        assert eval(params["policy_kwargs"], vars(exp_manager)) == ours, env_id
+        skip = {"policy", "policy_kwargs", "replay_buffer_class", "env_wrapper"}
+        assert {k: v for k, v in params.items() if k not in skip} == {k: v for k, v in context.items() if k not in skip}, (
+            env_id
+        )
+    assert study.VARIANT_ALGOS["tqc_context"] == study.VARIANT_ALGOS["sb3_tqc_her"] == "tqc"

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import optuna
 import pytest
@@ -36,6 +37,10 @@ def zoo(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
     return result
 
 
+#: gymnasium-robotics 1.4.2's Fetch tasks fail in set_joint_qpos with mujoco >= 3.12 (see setup.cfg's fetch extra).
+FETCH_RUNS = tuple(int(part) for part in mujoco.__version__.split(".")[:2]) < (3, 12)
+
+
 def test_yaml_files_resolve() -> None:
     """Every file has the five variants' four tasks, and every name in them resolves as rl_zoo3 resolves it."""
     import rl_zoo3.exp_manager as exp_manager
@@ -44,12 +49,15 @@ def test_yaml_files_resolve() -> None:
     register()
     # The variants' files; sac_context.yml and tqc_context.yml are checked in tests/test_sac_tqc.py,
     # sb3_td3_her.yml (SB3's own TD3 + HER, for the studies) in tests/test_study.py.
-    others = {"sac_context", "tqc_context", "sb3_td3_her"}
+    # sb3_tqc_her.yml (TQC + HER, MultiInputPolicy) in tests/test_study.py too.
+    others = {"sac_context", "tqc_context", "sb3_td3_her", "sb3_tqc_her"}
     assert {p.stem for p in HYPERPARAMS.glob("*.yml")} - others == set(VARIANTS)
     for path in (HYPERPARAMS / f"{name}.yml" for name in VARIANTS):
         with open(path) as file:
             config = yaml.load(file, Loader=yaml.UnsafeLoader)
-        assert set(config) == set(TASKS), path.name
+        # The variants of studies/fetch.yml also carry gymnasium-robotics' FetchReach-v4.
+        fetch = {"FetchReach-v4"} if path.stem in ("conther_v1", "td3_her") else set()
+        assert set(config) == set(TASKS) | fetch, path.name
         for env_id, params in config.items():
             assert params["train_freq"] == [1, "episode"] and params["gradient_steps"] == 40
             steps = gym.spec(env_id).max_episode_steps
@@ -57,8 +65,9 @@ def test_yaml_files_resolve() -> None:
             # Algorithm 1's schedule: one soft update per episode, the HER baselines' polyak; gamma 1 - 1/T.
             assert (params["target_update"], params["tau"]) == ("episode", 0.05), path.name
             assert params["gamma"] == pytest.approx(1 - 1 / steps), (path.name, env_id)
-            assert params.get("env_kwargs") == (None if env_id == "UR3Reach-v0" else {"update_every": 3})
-            epochs = 25 if env_id == "UR3Reach-v0" else 20
+            reaching = env_id in ("UR3Reach-v0", "FetchReach-v4")
+            assert params.get("env_kwargs") == (None if reaching else {"update_every": 3})
+            epochs = {"UR3Reach-v0": 25, "FetchReach-v4": 10}.get(env_id, 20)
             assert params["n_timesteps"] == epochs * 50 * steps, (path.name, env_id)
             assert params["policy"] in CONTHER.policy_aliases and params["policy"] in TD3.policy_aliases
             kwargs = {
@@ -74,6 +83,8 @@ def test_yaml_files_resolve() -> None:
             callbacks = get_callback_list(params)
             assert [type(c) for c in callbacks] == [EpochEvalCallback]
             assert callbacks[0].episodes_per_epoch == 50 and callbacks[0].n_eval_episodes == 10
+            if env_id.startswith("Fetch") and not FETCH_RUNS:
+                continue  # its settings are checked above; building it needs the .venv-fetch of make setup-fetch
             env = gym.make(env_id, **params.get("env_kwargs", {}))
             env = wrapper(env) if wrapper else env
             window = isinstance(env, ContextWindowWrapper)

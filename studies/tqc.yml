@@ -1,0 +1,16 @@
+# Issue 13's learning check: TQC with the context policy (hyperparams/tqc_context.yml) against TQC + HER
+# with MultiInputPolicy (hyperparams/sb3_tqc_her.yml), set alike in everything but the policy and the
+# buffer. UR3Reach-v0 (default dynamics) at the paper's budget; FetchReach-v4 at rl_zoo3's (20,000
+# steps of one gradient step each, read as 8 epochs of 50 episodes), which needs mujoco < 3.12:
+#
+#   .venv-fetch/bin/python -m sb3_conther.study run studies/tqc.yml
+study: tqc
+results: docs/results/tqc
+groups:
+  - task: UR3Reach-v0
+    variants: [tqc_context, sb3_tqc_her]
+    seeds: [0, 1, 2]
+  - task: FetchReach-v4
+    epochs: 8
+    variants: [tqc_context, sb3_tqc_her]
+    seeds: [0, 1, 2]
