@@ -437,7 +437,7 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
 
 
 def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> Path | None:
-    """Success rate and final-step success against epoch, mean and 95 % bootstrap band over seeds."""
+    """Success rate and final-step success against env steps, mean and 95 % bootstrap band over seeds."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -450,15 +450,16 @@ def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> P
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     for ax, (key, title) in zip(axes, panels, strict=True):
         for variant in _order(list(finished)):
-            runs = np.stack([finished[variant][seed][key] for seed in sorted(finished[variant])])
-            x = np.arange(1, runs.shape[1] + 1)
+            seeds = sorted(finished[variant])
+            runs = np.stack([finished[variant][seed][key] for seed in seeds])
+            x = finished[variant][seeds[0]]["timesteps"]  # env steps at each epoch's end, as in the CSV
             mean = runs.mean(axis=0)
             (line,) = ax.plot(x, mean, label=f"{LABELS.get(variant, variant)} ({runs.shape[0]} seeds)")
             if runs.shape[0] > 1:
                 bands = np.array([bootstrap_interval([runs[:, i]], _mean, n_resamples=2000) for i in range(runs.shape[1])])
                 ax.fill_between(x, bands[:, 0], bands[:, 1], color=line.get_color(), alpha=0.2)
         ax.set_title(title)
-        ax.set_xlabel("epoch")
+        ax.set_xlabel(f"env steps (an epoch is {study.episodes_per_epoch} episodes)")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
