@@ -6,6 +6,9 @@
 #   .venv-fetch/bin/python -m sb3_conther.study run studies/tqc.yml
 study: tqc
 results: docs/results/tqc
+# 50 validation episodes per epoch, not the paper's 10: the metric's noise shrinks about 2.2x, for about
+# 3 % more wall time (benchmarks/run_overhead.py: 10 episodes are 0.7 % of an epoch).
+eval_episodes: 50
 groups:
   - task: UR3Reach-v0
     variants: [tqc_context, sb3_tqc_her]
