@@ -63,7 +63,7 @@ PAIRS = (("conther_v1", "td3_her"), ("conther_v1", "sb3_td3_her"), ("tqc_context
 #: The paper's baselines, against whose mean and best CONTHER-v1's gain is reported (section IV-B).
 PAPER_BASELINES = ("conther_v0", "td3_context", "td3_her", "td3")
 STUDY_KEYS = {"study", "results", "epochs", "episodes_per_epoch", "eval_episodes", "hyperparams", "overrides", "groups"}
-GROUP_KEYS = {"name", "task", "variants", "seeds", "env_kwargs", "epochs", "algo"}
+GROUP_KEYS = {"name", "task", "variants", "seeds", "env_kwargs", "epochs", "algo", "overrides"}
 DOCS_BEGIN, DOCS_END = "<!-- study {name}: begin (python -m sb3_conther.study report) -->", "<!-- study {name}: end -->"
 
 
@@ -78,6 +78,8 @@ class Cell:
     algo: str
     epochs: int
     env_kwargs: tuple[tuple[str, Any], ...] = ()
+    #: rl_zoo3 ``--hyperparams`` entries (``key:value``) of this cell's group, after the study's own.
+    overrides: tuple[str, ...] = ()
 
     @property
     def key(self) -> str:
@@ -139,6 +141,12 @@ class Study:
             task = str(group["task"])
             epochs = group.get("epochs", self.epochs) or compare.PAPER_EPOCHS.get(task, 20)
             env_kwargs = tuple(sorted((group.get("env_kwargs") or {}).items()))
+            overrides = group.get("overrides") or []
+            if not isinstance(overrides, list) or not all(isinstance(item, str) and ":" in item for item in overrides):
+                raise ValueError(
+                    f"{where}: 'overrides' is a list of rl_zoo3 hyperparameters as 'key:value' strings, "
+                    f'e.g. ["gamma:0.95"]; got {overrides!r}'
+                )
             variants = list(group.get("variants", ["conther_v1", "td3_her"]))
             for variant in variants:
                 if not (self.hyperparams / f"{variant}.yml").is_file():
@@ -149,7 +157,8 @@ class Study:
             for seed in group.get("seeds", [0, 1, 2]):
                 for variant in variants:
                     algo = str(group.get("algo", VARIANT_ALGOS.get(variant, "conther")))
-                    cells.append(Cell(str(group.get("name", task)), task, variant, int(seed), algo, int(epochs), env_kwargs))
+                    name = str(group.get("name", task))
+                    cells.append(Cell(name, task, variant, int(seed), algo, int(epochs), env_kwargs, tuple(overrides)))
         keys = [cell.key for cell in cells]
         repeated = sorted({key for key in keys if keys.count(key) > 1})
         if repeated:
@@ -229,7 +238,7 @@ def run_cell(study: Study, cell: Cell, runs: Path, threads: int = 1) -> float:
         stop_when_solved=None,
         buffer_size=None,
         progress=False,
-        extra_hyperparams=study.overrides,
+        extra_hyperparams=[*study.overrides, *cell.overrides],
     )
     n_timesteps = cell.epochs * study.episodes_per_epoch * compare.episode_steps(cell.task)
     gflops = matmul_gflops()

@@ -69,6 +69,8 @@ def test_study_file_mistakes_say_what_to_change(tmp_path: Path) -> None:
         ({"groups": [{**good, "seed": [1]}]}, "unknown keys ['seed']"),
         ({"groups": [good, good]}, "declared twice"),
         ({"epoch": 3}, "unknown keys ['epoch']"),
+        ({"groups": [{**good, "overrides": "gamma:0.9"}]}, "'overrides' is a list of rl_zoo3 hyperparameters"),
+        ({"groups": [{**good, "overrides": ["gamma=0.9"]}]}, "as 'key:value' strings"),
     ]
     for change, message in cases:
         spec.write_text(yaml.safe_dump({**yaml.safe_load(spec.read_text()), **change}))
@@ -93,7 +95,8 @@ def test_study_file_mistakes_say_what_to_change(tmp_path: Path) -> None:
 
 def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
     # CONTHER-v1 (--algo conther) and SB3's own TD3 + HerReplayBuffer (--algo td3), side by side.
-    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1", "sb3_td3_her"], "seeds": [0]}]
+    # A group's overrides reach its runs' rl_zoo3 settings.
+    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1", "sb3_td3_her"], "seeds": [0], "overrides": ["gamma:0.9"]}]
     spec = write_study(tmp_path, "grid", groups, 2)
     runs = tmp_path / "runs"
     out = cli("run", str(spec), "--runs", str(runs), "--workers", "2", "--heartbeat", "2")
@@ -105,6 +108,9 @@ def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
         assert [row["episodes"] for row in rows] == ["2", "4"]
         compute = json.loads((results / variant / "seed_0.json").read_text())
         assert compute["wall_s"] > 0 and compute["matmul_gflops"] > 0
+        (config,) = (runs / "grid" / "UR3Reach-v0" / variant / "seed_0").glob("*/*/UR3Reach-v0/config.yml")
+        settings = dict(yaml.load(config.read_text(), Loader=yaml.UnsafeLoader))
+        assert settings["gamma"] == 0.9 and settings["batch_size"] == 32, settings  # group, then study overrides
     states = trial_states(spec, f"sqlite:///{(runs / 'grid' / 'study.db').resolve()}")
     assert states == {"UR3Reach-v0/conther_v1/seed_0": ["COMPLETE"], "UR3Reach-v0/sb3_td3_her/seed_0": ["COMPLETE"]}
     # The table is the CSVs': recompute the paper's metric by hand.
