@@ -441,7 +441,7 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
         if not (study.results / c.group / c.variant / f"seed_{c.seed}.csv").is_file()
     ]
     if missing:
-        lines += ["", f"Not started: {', '.join(missing)}."]
+        lines += ["", f"No results yet (queued or running): {', '.join(missing)}."]
     return "\n".join(lines), numbers
 
 
