@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import os
 import sys
 import threading
@@ -282,6 +283,9 @@ class MujocoUR3Env(GoalEnv):
                 self._viewer = viewer.launch_passive(self.model, self.data)
                 # The window lives in a daemon thread of MuJoCo's; close() joins it (see there).
                 self._viewer_threads = [t for t in threading.enumerate() if t not in before]
+                # An env left open at exit is closed first: atexit runs this before MuJoCo's glfw.terminate,
+                # registered while the window opened.
+                atexit.register(self.close)
             self._viewer.sync()
         return None
 
@@ -293,6 +297,7 @@ class MujocoUR3Env(GoalEnv):
             # The passive viewer's close() only asks its thread to stop. Left running, that thread still
             # tears down its GL context while the interpreter exits and GLFW's atexit terminate runs:
             # a segfault after the script's last line, now and then. Waiting for it makes close() final.
+            atexit.unregister(self.close)
             self._viewer.close()
             self._viewer = None
             for thread in self._viewer_threads:

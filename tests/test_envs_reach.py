@@ -295,6 +295,7 @@ def test_rgb_array_render() -> None:
 
 
 _HUMAN_SCRIPT = """
+import atexit
 import threading
 import gymnasium as gym
 import conther_envs
@@ -307,6 +308,10 @@ else:
     env.step(env.action_space.sample())
     env.close()
     print("rendered; threads left after close:", threading.active_count() - 1)
+    # One left open: exit closes it before GLFW ends (atexit runs this function after the env's handler).
+    atexit.register(lambda: print("threads left at exit:", threading.active_count() - 1, flush=True))
+    left_open = gym.make("UR3Reach-v0", render_mode="human")
+    left_open.reset(seed=1)
 """
 
 
@@ -343,6 +348,7 @@ def test_human_render_under_xvfb() -> None:
         assert result.returncode == 0 and "rendered" in result.stdout, result.stdout[-1000:] + result.stderr[-2000:]
         # close() waits for MuJoCo's viewer thread; one still running at exit crashed the process (SIGSEGV).
         assert "threads left after close: 0" in result.stdout, result.stdout[-1000:]
+        assert "threads left at exit: 0" in result.stdout, result.stdout[-1000:]
     finally:
         server.terminate()
         server.wait()
