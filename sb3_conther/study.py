@@ -529,7 +529,8 @@ def update_docs(study: Study, text: str, docs: Path) -> None:
     docs.write_text(content)
 
 
-def status(study: Study, storage: str) -> str:
+def status(study: Study, storage: str, runs: Path | None = None) -> str:
+    """One line per run: its queue state, and for a run with a folder under ``runs``, its epochs done."""
     from optuna.trial import TrialState
 
     optuna_study = open_study(study, storage)
@@ -541,6 +542,11 @@ def status(study: Study, storage: str) -> str:
     lines = []
     for cell in study.cells():
         name = state[cell.key].name.lower() if cell.key in state else "not queued"
+        if runs is not None and name != "complete":
+            found = compare.find_epochs(compare.run_dir(runs / study.name / cell.group, cell.variant, cell.seed))
+            done = len(compare.read_epochs(found).get("epoch", [])) if found is not None else 0
+            if done:  # checkpointed epochs: a stopped run continues from here
+                name += f", {done} of {cell.epochs} epochs"
         lines.append(f"{cell.key}: {name}")
     complete = sum(1 for s in state.values() if s == TrialState.COMPLETE)
     lines.append(f"{complete} of {len(study.cells())} runs finished")
@@ -570,7 +576,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(text)
         return
     if args.command == "status":
-        print(status(study, storage))
+        print(status(study, storage, args.runs))
         return
     if args.command == "work":
         finished = work(study, storage, args.runs, args.heartbeat, args.grace)
@@ -583,7 +589,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     processes = [subprocess.Popen(worker) for _ in range(max(1, args.workers))]
     codes = [process.wait() for process in processes]
     print(report(study))
-    print(status(study, storage))
+    print(status(study, storage, args.runs))
     if any(codes):
         raise SystemExit(f"a worker exited with {codes}; run the same command again to continue")
 

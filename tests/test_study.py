@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -160,6 +161,8 @@ def test_a_dead_workers_run_is_resumed_by_another_once(tmp_path: Path) -> None:
     while _processes_mentioning(str(run)):
         assert time.monotonic() < deadline, "the training process outlived its worker"
         time.sleep(0.2)
+    # status tells the dead run's checkpointed epochs (its trial is still 'running' until found stale).
+    assert re.search(r"UR3Reach-v0/conther_v1/seed_5: running, [12] of 3 epochs", study.status(loaded, storage, runs))
     second = subprocess.run(worker, env=ENV, capture_output=True, text=True, timeout=900)
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
     assert "1 runs finished" in second.stdout
