@@ -553,6 +553,29 @@ def status(study: Study, storage: str, runs: Path | None = None) -> str:
     return "\n".join(lines)
 
 
+def check_tasks(study: Study) -> None:
+    """Make and reset every task of the study once, so that a task this venv cannot run fails here, not per run."""
+    import gymnasium as gym
+    import mujoco
+
+    import conther_envs  # noqa: F401  (registers the UR3 tasks)
+
+    for task, env_kwargs in sorted({(cell.task, cell.env_kwargs) for cell in study.cells()}, key=repr):
+        try:
+            env = gym.make(task, **dict(env_kwargs))
+            env.reset(seed=0)
+            env.close()
+        except Exception as error:
+            hint = ""
+            if task.startswith("Fetch") and tuple(int(p) for p in mujoco.__version__.split(".")[:2]) >= (3, 12):
+                hint = (
+                    f" gymnasium-robotics' Fetch tasks need mujoco < 3.12 (this venv has {mujoco.__version__}): "
+                    f"run `make setup-fetch`, then `.venv-fetch/bin/python -m sb3_conther.study ...`."
+                )
+            problem = f"{type(error).__name__}: {error}"
+            raise RuntimeError(f"study {study.name}: {task} does not run here ({problem}).{hint}") from error
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("command", choices=["run", "work", "status", "report"])
@@ -568,6 +591,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         study = Study.load(args.study)
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
+    if args.command in ("run", "work"):
+        try:
+            check_tasks(study)
+        except RuntimeError as error:
+            raise SystemExit(str(error)) from None
     storage = args.storage or default_storage(study, args.runs)
     if args.command == "report":
         text = report(study)

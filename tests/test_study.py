@@ -248,3 +248,32 @@ def test_sb3_tqc_her_differs_from_tqc_context_only_in_policy_and_buffer() -> Non
             env_id
         )
     assert study.VARIANT_ALGOS["tqc_context"] == study.VARIANT_ALGOS["sb3_tqc_her"] == "tqc"
+
+
+def test_a_task_this_venv_cannot_run_stops_the_study_before_anything_is_queued(tmp_path: Path) -> None:
+    import mujoco
+
+    runs = tmp_path / "runs"
+    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [0], "env_kwargs": {"control_dt": -1}}]
+    result = subprocess.run(
+        [sys.executable, "-m", "sb3_conther.study", "run", str(write_study(tmp_path, "bad", groups, 1)), "--runs", str(runs)],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=300,
+        cwd=ROOT,
+    )
+    assert result.returncode != 0 and "study bad: UR3Reach-v0 does not run here (TypeError" in result.stderr, result.stderr
+    assert not runs.exists()  # no queue, no run folder
+    if tuple(int(p) for p in mujoco.__version__.split(".")[:2]) >= (3, 12):  # this venv is not .venv-fetch
+        fetch = subprocess.run(
+            [sys.executable, "-m", "sb3_conther.study", "work", str(ROOT / "studies" / "fetch.yml"), "--runs", str(runs)],
+            capture_output=True,
+            text=True,
+            env=ENV,
+            timeout=300,
+            cwd=ROOT,
+        )
+        assert fetch.returncode != 0 and "Fetch tasks need mujoco < 3.12" in fetch.stderr
+        assert "make setup-fetch" in fetch.stderr
+        assert not runs.exists()
