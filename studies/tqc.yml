@@ -10,10 +10,11 @@ results: docs/results/tqc
 # 3 % more wall time (benchmarks/run_overhead.py: 10 episodes are 0.7 % of an epoch).
 eval_episodes: 50
 groups:
-  - task: UR3Reach-v0
-    variants: [tqc_context, sb3_tqc_her]
-    seeds: [0, 1, 2]
+  # FetchReach first: its runs are short (20,000 gradient steps on [64, 64] heads).
   - task: FetchReach-v4
     epochs: 8
+    variants: [tqc_context, sb3_tqc_her]
+    seeds: [0, 1, 2]
+  - task: UR3Reach-v0
     variants: [tqc_context, sb3_tqc_her]
     seeds: [0, 1, 2]
