@@ -12,7 +12,13 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+from stable_baselines3.common.vec_env import (
+    DummyVecEnv,
+    VecEnv,
+    VecNormalize,
+    sync_envs_normalization,
+    unwrap_vec_normalize,
+)
 
 from sb3_conther.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from sb3_conther.wrappers import ContextWindowWrapper, window_len_of
@@ -165,10 +171,25 @@ class EpochEvalCallback(BaseCallback):
             env: gym.Env = Monitor(gym.make(spec.id, **spec.kwargs), info_keywords=("is_success",))
             return ContextWindowWrapper(env, context_len) if context_len is not None else env
 
-        eval_env = DummyVecEnv([make])
+        eval_env: VecEnv = DummyVecEnv([make])
         if self.model.seed is not None:
             # Validation episodes drawn from their own seeded stream: the same goals in every run of a seed.
             eval_env.seed(self.model.seed + 10_000)
+        normalize = unwrap_vec_normalize(train_env)
+        if normalize is not None:
+            # A policy trained behind VecNormalize (rl_zoo3's `normalize: true`) reads normalised
+            # observations: validation goes through the same statistics, copied from the training env
+            # before every validation (validate) and never updated by it; rewards stay raw.
+            eval_env = VecNormalize(
+                eval_env,
+                training=False,
+                norm_obs=normalize.norm_obs,
+                norm_reward=False,
+                clip_obs=normalize.clip_obs,
+                gamma=normalize.gamma,
+                epsilon=normalize.epsilon,
+                norm_obs_keys=normalize.norm_obs_keys,
+            )
         return eval_env
 
     # ------------------------------------------------------------------ hooks
@@ -218,6 +239,8 @@ class EpochEvalCallback(BaseCallback):
                 final_success.append(float(info.get("is_success", 0.0)))
 
         assert self.eval_env is not None
+        if isinstance(self.eval_env, VecEnv):
+            sync_envs_normalization(self.training_env, self.eval_env)  # a no-op unless both normalise
         returns, _ = evaluate_policy(
             self.model,  # type: ignore[arg-type]
             self.eval_env,

@@ -2,9 +2,9 @@
 
 A checkpoint holds everything the rest of a run depends on: the networks and their optimisers, the
 algorithm's counters and last observation, the filled part of the replay buffer, the training and
-validation envs (pickled whole, MuJoCo state and random generators included), the global random
-states (NumPy, torch, Python) and the callback's own state. Restored at an epoch boundary, a run then
-repeats the uninterrupted one step for step.
+validation envs (pickled whole, layer by layer, MuJoCo state, random generators and VecNormalize
+statistics included), the global random states (NumPy, torch, Python) and the callback's own state.
+Restored at an epoch boundary, a run then repeats the uninterrupted one step for step.
 
 Writing is atomic: the files go into ``<dir>/epoch_<n>.tmp``, each with its SHA-256 in
 ``manifest.json``, and the folder is renamed to ``epoch_<n>`` only when complete. Loading checks
@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import itertools
 import json
 import os
 import pickle
@@ -29,7 +30,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 MANIFEST = "manifest.json"
 #: Checkpoints kept: the newest, and one to fall back to if the newest turns out damaged.
@@ -88,6 +89,34 @@ def _log_writers(env: VecEnv | None) -> list[Any]:
             )
         vec = getattr(vec, "venv", None)
     return found
+
+
+def _layers(env: VecEnv | None) -> list[Any] | None:
+    """
+    ``env`` as the list of its layers, outermost VecEnv wrapper first, for pickling.
+
+    SB3's VecNormalize leaves out its ``venv`` when pickled (``__getstate__``), so a normalised env
+    pickled whole comes back without the envs it wraps. Pickled as a list, every layer is kept (shared
+    objects once), and :func:`_relink` gives each VecNormalize its inner env back.
+    """
+    if env is None:
+        return None
+    layers: list[Any] = []
+    vec: Any = env
+    while vec is not None:
+        layers.append(vec)
+        vec = getattr(vec, "venv", None)
+    return layers
+
+
+def _relink(layers: list[Any] | VecEnv | None) -> VecEnv | None:
+    """The env of :func:`_layers`' list (a checkpoint of 0.3.0 or older holds the env itself)."""
+    if not isinstance(layers, list):
+        return layers
+    for outer, inner in itertools.pairwise(layers):
+        if isinstance(outer, VecNormalize):
+            outer.set_venv(inner)  # its venv, and the running returns (zero at an epoch's end, an episode's end)
+    return layers[0]
 
 
 def _buffer_state(buffer: ReplayBuffer) -> dict[str, Any]:
@@ -168,7 +197,7 @@ def save_checkpoint(
         for wrapper, _ in writers:
             wrapper.results_writer = None
         with open(tmp / "envs.pkl", "wb") as file:
-            cloudpickle.dump(envs, file)
+            cloudpickle.dump({name: _layers(env) for name, env in envs.items()}, file)
     finally:
         for wrapper, writer in writers:
             wrapper.results_writer = writer
@@ -243,7 +272,7 @@ def load_checkpoint(folder: Path, model: OffPolicyAlgorithm) -> tuple[VecEnv, Ve
         assert model.replay_buffer is not None
         _restore_buffer(model.replay_buffer, pickle.load(file))
     with open(folder / "envs.pkl", "rb") as file:
-        envs = pickle.load(io.BytesIO(file.read()))
+        envs = {name: _relink(layers) for name, layers in pickle.load(io.BytesIO(file.read())).items()}
     # The restored monitors write into this run's log files, as the envs this run made would have.
     restored, current = _log_writers(envs["train"]), _log_writers(model.get_env())
     for old, new in zip(restored, current, strict=False):
@@ -251,4 +280,6 @@ def load_checkpoint(folder: Path, model: OffPolicyAlgorithm) -> tuple[VecEnv, Ve
     np.random.set_state(state["random"]["numpy"])
     random.setstate(state["random"]["python"])
     th.set_rng_state(state["random"]["torch"])
-    return envs["train"], envs["eval"], state["extra"]
+    train = envs["train"]
+    assert train is not None, f"{folder} holds no training env"
+    return train, envs["eval"], state["extra"]

@@ -1,0 +1,111 @@
+"""EpochEvalCallback's validation env: the same observations the policy trains on."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+import conther_envs  # noqa: F401
+from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper
+from sb3_conther.callbacks import EpochEvalCallback
+
+SMALL = dict(d_model=16, n_heads=2, n_layers=1, ff_dim=32, net_arch=[32, 32])
+
+
+def test_validation_goes_through_the_training_envs_normalisation() -> None:
+    # rl_zoo3's `normalize: true` (its FetchReach TQC settings): the policy reads VecNormalize's output.
+    train = VecNormalize(DummyVecEnv([lambda: ContextWindowWrapper(Monitor(gym.make("UR3Reach-v0")), 2)]), gamma=0.95)
+    model = CONTHER(
+        "ContextTransformerPolicy",
+        train,
+        replay_buffer_class=ContextHerReplayBuffer,
+        policy_kwargs=SMALL,
+        learning_starts=50,
+        batch_size=32,
+        buffer_size=1_000,
+        seed=0,
+    )
+    callback = EpochEvalCallback(episodes_per_epoch=2, n_eval_episodes=1)
+    model.learn(100, callback=callback)
+    assert len(callback.history) == 1
+    evaluation = callback.eval_env
+    assert isinstance(evaluation, VecNormalize)
+    assert not evaluation.training and not evaluation.norm_reward  # validation neither updates statistics nor scales rewards
+    for key in ("observation", "desired_goal", "achieved_goal"):
+        np.testing.assert_array_equal(evaluation.obs_rms[key].mean, train.obs_rms[key].mean)
+        np.testing.assert_array_equal(evaluation.obs_rms[key].var, train.obs_rms[key].var)
+    # What the policy is shown at validation is the training env's normalisation of the raw window.
+    shown = evaluation.reset()
+    raw = evaluation.get_original_obs()
+    expected = train.normalize_obs(raw)
+    for key in shown:
+        np.testing.assert_allclose(shown[key], expected[key], rtol=1e-6)
+    assert not np.allclose(shown["observation"], raw["observation"])
+    # The training env goes on learning its statistics; the next validation copies them again.
+    train.obs_rms["observation"].mean += 1.0
+    callback.validate()
+    np.testing.assert_array_equal(evaluation.obs_rms["observation"].mean, train.obs_rms["observation"].mean)
+
+
+def test_validation_without_normalisation_is_a_plain_vec_env() -> None:
+    train = DummyVecEnv([lambda: ContextWindowWrapper(Monitor(gym.make("UR3Reach-v0")), 2)])
+    model = CONTHER(
+        "ContextTransformerPolicy",
+        train,
+        replay_buffer_class=ContextHerReplayBuffer,
+        policy_kwargs=SMALL,
+        learning_starts=50,
+        batch_size=32,
+        buffer_size=1_000,
+        seed=0,
+    )
+    callback = EpochEvalCallback(episodes_per_epoch=2, n_eval_episodes=1)
+    model.learn(100, callback=callback)
+    assert type(callback.eval_env) is DummyVecEnv and len(callback.history) == 1
+
+
+def _normalised_run(checkpoints, steps: int, keep: bool = False) -> tuple[CONTHER, EpochEvalCallback]:
+    train = VecNormalize(DummyVecEnv([lambda: ContextWindowWrapper(Monitor(gym.make("UR3Reach-v0")), 2)]), gamma=0.95)
+    model = CONTHER(
+        "ContextTransformerPolicy",
+        train,
+        replay_buffer_class=ContextHerReplayBuffer,
+        policy_kwargs=SMALL,
+        learning_starts=50,
+        batch_size=32,
+        buffer_size=1_000,
+        train_freq=(1, "episode"),
+        gradient_steps=4,
+        seed=0,
+    )
+    callback = EpochEvalCallback(
+        episodes_per_epoch=2, n_eval_episodes=1, checkpoint_dir=str(checkpoints), keep_checkpoints=keep
+    )
+    model.learn(steps, callback=callback)
+    return model, callback
+
+
+def test_a_normalised_run_resumes_with_its_statistics(tmp_path, capsys) -> None:
+    # SB3's VecNormalize drops the env it wraps when pickled: the checkpoint keeps every layer.
+    reference, ref_callback = _normalised_run(tmp_path / "reference", 200)
+    _normalised_run(tmp_path / "resumed", 100, keep=True)  # stops after epoch 1, as if killed there
+    resumed, callback = _normalised_run(tmp_path / "resumed", 200)  # a new process would do the same
+    assert callback.epoch == 2 and resumed.num_timesteps == 200
+    assert "resuming from the end of epoch 1" in capsys.readouterr().out
+    env = resumed.get_env()
+    assert isinstance(env, VecNormalize) and isinstance(env.venv, DummyVecEnv) and env.training
+    assert resumed._vec_normalize_env is env  # the buffer's samples are normalised by the restored statistics
+    assert isinstance(callback.eval_env, VecNormalize) and callback.eval_env.venv is not None
+    ref_env = reference.get_env()
+    assert isinstance(ref_env, VecNormalize)
+    for key in ("observation", "desired_goal", "achieved_goal"):
+        np.testing.assert_allclose(env.obs_rms[key].mean, ref_env.obs_rms[key].mean, rtol=1e-6)
+        np.testing.assert_allclose(env.obs_rms[key].var, ref_env.obs_rms[key].var, rtol=1e-6)
+    assert len(callback.history) == len(ref_callback.history) == 2
+    for got, want in zip(callback.history, ref_callback.history, strict=True):
+        assert got.keys() == want.keys()
+        for key in got:
+            assert got[key] == pytest.approx(want[key], rel=1e-5, abs=1e-7), key
