@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import gymnasium as gym
 import numpy as np
 import pytest
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 import conther_envs  # noqa: F401
 from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper
@@ -15,19 +17,16 @@ from sb3_conther.callbacks import EpochEvalCallback
 SMALL = dict(d_model=16, n_heads=2, n_layers=1, ff_dim=32, net_arch=[32, 32])
 
 
+def _model(train: VecEnv, **kwargs: Any) -> CONTHER:
+    """A small CONTHER on ``train`` (a window of 2 over UR3Reach), seeded; ``kwargs`` on top."""
+    settings: dict[str, Any] = dict(policy_kwargs=SMALL, learning_starts=50, batch_size=32, buffer_size=1_000, seed=0)
+    return CONTHER("ContextTransformerPolicy", train, replay_buffer_class=ContextHerReplayBuffer, **{**settings, **kwargs})
+
+
 def test_validation_goes_through_the_training_envs_normalisation() -> None:
     # rl_zoo3's `normalize: true` (its FetchReach TQC settings): the policy reads VecNormalize's output.
     train = VecNormalize(DummyVecEnv([lambda: ContextWindowWrapper(Monitor(gym.make("UR3Reach-v0")), 2)]), gamma=0.95)
-    model = CONTHER(
-        "ContextTransformerPolicy",
-        train,
-        replay_buffer_class=ContextHerReplayBuffer,
-        policy_kwargs=SMALL,
-        learning_starts=50,
-        batch_size=32,
-        buffer_size=1_000,
-        seed=0,
-    )
+    model = _model(train)
     callback = EpochEvalCallback(episodes_per_epoch=2, n_eval_episodes=1)
     model.learn(100, callback=callback)
     assert len(callback.history) == 1
@@ -52,16 +51,7 @@ def test_validation_goes_through_the_training_envs_normalisation() -> None:
 
 def test_validation_without_normalisation_is_a_plain_vec_env() -> None:
     train = DummyVecEnv([lambda: ContextWindowWrapper(Monitor(gym.make("UR3Reach-v0")), 2)])
-    model = CONTHER(
-        "ContextTransformerPolicy",
-        train,
-        replay_buffer_class=ContextHerReplayBuffer,
-        policy_kwargs=SMALL,
-        learning_starts=50,
-        batch_size=32,
-        buffer_size=1_000,
-        seed=0,
-    )
+    model = _model(train)
     callback = EpochEvalCallback(episodes_per_epoch=2, n_eval_episodes=1)
     model.learn(100, callback=callback)
     assert type(callback.eval_env) is DummyVecEnv and len(callback.history) == 1
@@ -69,18 +59,7 @@ def test_validation_without_normalisation_is_a_plain_vec_env() -> None:
 
 def _normalised_run(checkpoints, steps: int, keep: bool = False) -> tuple[CONTHER, EpochEvalCallback]:
     train = VecNormalize(DummyVecEnv([lambda: ContextWindowWrapper(Monitor(gym.make("UR3Reach-v0")), 2)]), gamma=0.95)
-    model = CONTHER(
-        "ContextTransformerPolicy",
-        train,
-        replay_buffer_class=ContextHerReplayBuffer,
-        policy_kwargs=SMALL,
-        learning_starts=50,
-        batch_size=32,
-        buffer_size=1_000,
-        train_freq=(1, "episode"),
-        gradient_steps=4,
-        seed=0,
-    )
+    model = _model(train, train_freq=(1, "episode"), gradient_steps=4)
     callback = EpochEvalCallback(
         episodes_per_epoch=2, n_eval_episodes=1, checkpoint_dir=str(checkpoints), keep_checkpoints=keep
     )
