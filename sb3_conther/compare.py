@@ -326,7 +326,9 @@ def plot(data: dict[str, dict[str, np.ndarray]], out: Path, env_id: str) -> Path
             epochs = metrics["epoch"][0]
             mean, std = np.nanmean(metrics[key], axis=0), np.nanstd(metrics[key], axis=0)
             n_seeds = metrics[key].shape[0]
-            (line,) = ax.plot(epochs, mean, label=f"{VARIANTS.get(variant, variant)} ({n_seeds} seeds)")
+            (line,) = ax.plot(
+                epochs, mean, label=f"{VARIANTS.get(variant, variant)} ({n_seeds} seed{'' if n_seeds == 1 else 's'})"
+            )
             ax.fill_between(epochs, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         ax.set_title(title)
         ax.set_xlabel("epoch")

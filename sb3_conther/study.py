@@ -429,6 +429,8 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
             paper = " (paper: +28.21)" if (ours, other) == ("conther_v1", "td3_her") else ""
             interval = _fmt(gain, *bootstrap_interval([a, b], diff), 1, True)
             gains.append(f"- {LABELS[ours]} over {LABELS[other]}: {interval} pp{paper}")
+    if not per_variant:  # nothing finished: the caption alone, no table without rows
+        lines = lines[:1]
     if gains:
         title = "Gain in success rate (paper's metric), percentage points [95 % bootstrap interval over seeds]:"
         lines += ["", title, "", *gains]
@@ -463,7 +465,9 @@ def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> P
             runs = np.stack([finished[variant][seed][key] for seed in seeds])
             x = finished[variant][seeds[0]]["timesteps"]  # env steps at each epoch's end, as in the CSV
             mean = runs.mean(axis=0)
-            (line,) = ax.plot(x, mean, label=f"{LABELS.get(variant, variant)} ({runs.shape[0]} seeds)")
+            (line,) = ax.plot(
+                x, mean, label=f"{LABELS.get(variant, variant)} ({runs.shape[0]} seed{'' if runs.shape[0] == 1 else 's'})"
+            )
             if runs.shape[0] > 1:
                 bands = np.array([bootstrap_interval([runs[:, i]], _mean, n_resamples=2000) for i in range(runs.shape[1])])
                 ax.fill_between(x, bands[:, 0], bands[:, 1], color=line.get_color(), alpha=0.2)

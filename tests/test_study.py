@@ -94,6 +94,16 @@ def test_study_file_mistakes_say_what_to_change(tmp_path: Path) -> None:
     ] == ["td3"] * 2
 
 
+def test_a_group_with_nothing_finished_gets_no_empty_table(tmp_path: Path) -> None:
+    spec = write_study(tmp_path, "s", [{"task": "UR3Reach-v0", "variants": ["conther_v1", "td3_her"], "seeds": [0, 1]}], 2)
+    text, numbers = study.group_table(study.Study.load(spec), "UR3Reach-v0", "UR3Reach-v0", 2)
+    assert numbers == {}
+    assert "| variant |" not in text and "Gain" not in text
+    assert text.endswith(
+        "No results yet (queued or running): conther_v1/seed_0, td3_her/seed_0, conther_v1/seed_1, td3_her/seed_1."
+    )
+
+
 def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
     # CONTHER-v1 (--algo conther) and SB3's own TD3 + HerReplayBuffer (--algo td3), side by side.
     # A group's overrides reach its runs' rl_zoo3 settings.
