@@ -402,6 +402,9 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
         seeds = ", ".join(str(seed) for seed in sorted(runs))
         lines.append(f"| {LABELS.get(variant, variant)} | {len(runs)} ({seeds}) | " + " | ".join(cells) + " |")
     gains = []
+    # The paper's two headline numbers are for point reaching on its UR3 (our UR3Reach-v0, any servo);
+    # on other tasks the gains are shown without them.
+    on_paper_task = task.startswith("UR3Reach")
     baselines = [b for b in PAPER_BASELINES if b in per_variant]
     if "conther_v1" in per_variant and len(baselines) > 1:
         v1 = per_variant["conther_v1"]["success"]
@@ -415,7 +418,8 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
         names = ", ".join(LABELS[b] for b in baselines)
         gains.append(
             f"- CONTHER-v1 over the mean of {names}: "
-            f"{_fmt(gain, *bootstrap_interval([v1, *others], over_mean), 1, True)} pp (paper: +38.46)"
+            f"{_fmt(gain, *bootstrap_interval([v1, *others], over_mean), 1, True)} pp"
+            + (" (paper: +38.46)" if on_paper_task else "")
         )
 
     def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -426,7 +430,7 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
             a, b = per_variant[ours]["success"], per_variant[other]["success"]
             gain = float(diff(a, b))
             numbers["gain_over_" + other + "_pp" if ours == "conther_v1" else f"gain_{ours}_over_{other}_pp"] = gain
-            paper = " (paper: +28.21)" if (ours, other) == ("conther_v1", "td3_her") else ""
+            paper = " (paper: +28.21)" if (ours, other) == ("conther_v1", "td3_her") and on_paper_task else ""
             interval = _fmt(gain, *bootstrap_interval([a, b], diff), 1, True)
             gains.append(f"- {LABELS[ours]} over {LABELS[other]}: {interval} pp{paper}")
     if not per_variant:  # nothing finished: the caption alone, no table without rows

@@ -104,6 +104,22 @@ def test_a_group_with_nothing_finished_gets_no_empty_table(tmp_path: Path) -> No
     )
 
 
+def test_the_papers_headline_numbers_are_quoted_for_point_reaching_only(tmp_path: Path) -> None:
+    # The same two committed runs, filed once as UR3Reach-v0 and once as UR3Circle-v0.
+    groups = [{"task": task, "variants": ["conther_v1", "td3_her"], "seeds": [0]} for task in ("UR3Reach-v0", "UR3Circle-v0")]
+    loaded = study.Study.load(write_study(tmp_path, "s", groups, 25))
+    for task in ("UR3Reach-v0", "UR3Circle-v0"):
+        for variant in ("conther_v1", "td3_her"):
+            target = tmp_path / "results" / task / variant / "seed_0.csv"
+            target.parent.mkdir(parents=True)
+            target.write_bytes((ROOT / "docs" / "results" / "reach" / "UR3Reach-v0" / variant / "seed_0.csv").read_bytes())
+    reach, numbers = study.group_table(loaded, "UR3Reach-v0", "UR3Reach-v0", 25)
+    circle, _ = study.group_table(loaded, "UR3Circle-v0", "UR3Circle-v0", 25)
+    gain = f"- CONTHER-v1 over TD3+HER: {numbers['gain_over_td3_her_pp']:+.1f} pp"
+    assert f"{gain} (paper: +28.21)" in reach.splitlines()
+    assert gain in circle.splitlines() and "(paper: +" not in circle
+
+
 def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
     # CONTHER-v1 (--algo conther) and SB3's own TD3 + HerReplayBuffer (--algo td3), side by side.
     # A group's overrides reach its runs' rl_zoo3 settings.
