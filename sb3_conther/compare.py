@@ -314,6 +314,11 @@ def write_table(rows: list[dict[str, float | str]], out: Path, env_id: str, last
     return path
 
 
+def seeds_label(n: int) -> str:
+    """ "1 seed", "3 seeds": the count in a legend."""
+    return f"{n} seed{'' if n == 1 else 's'}"
+
+
 def plot(data: dict[str, dict[str, np.ndarray]], out: Path, env_id: str) -> Path:
     import matplotlib
 
@@ -326,9 +331,7 @@ def plot(data: dict[str, dict[str, np.ndarray]], out: Path, env_id: str) -> Path
             epochs = metrics["epoch"][0]
             mean, std = np.nanmean(metrics[key], axis=0), np.nanstd(metrics[key], axis=0)
             n_seeds = metrics[key].shape[0]
-            (line,) = ax.plot(
-                epochs, mean, label=f"{VARIANTS.get(variant, variant)} ({n_seeds} seed{'' if n_seeds == 1 else 's'})"
-            )
+            (line,) = ax.plot(epochs, mean, label=f"{VARIANTS.get(variant, variant)} ({seeds_label(n_seeds)})")
             ax.fill_between(epochs, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         ax.set_title(title)
         ax.set_xlabel("epoch")

@@ -469,9 +469,7 @@ def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> P
             runs = np.stack([finished[variant][seed][key] for seed in seeds])
             x = finished[variant][seeds[0]]["timesteps"]  # env steps at each epoch's end, as in the CSV
             mean = runs.mean(axis=0)
-            (line,) = ax.plot(
-                x, mean, label=f"{LABELS.get(variant, variant)} ({runs.shape[0]} seed{'' if runs.shape[0] == 1 else 's'})"
-            )
+            (line,) = ax.plot(x, mean, label=f"{LABELS.get(variant, variant)} ({compare.seeds_label(runs.shape[0])})")
             if runs.shape[0] > 1:
                 bands = np.array([bootstrap_interval([runs[:, i]], _mean, n_resamples=2000) for i in range(runs.shape[1])])
                 ax.fill_between(x, bands[:, 0], bands[:, 1], color=line.get_color(), alpha=0.2)
