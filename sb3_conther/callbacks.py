@@ -64,7 +64,8 @@ class EpochEvalCallback(BaseCallback):
         networks, optimisers, replay buffer, envs, random states, this callback's state), written
         atomically; a run started again with the same ``checkpoint_dir`` continues from the last whole
         checkpoint and gives the epochs of an uninterrupted run. The checkpoints are deleted when the run
-        ends normally (``keep_checkpoints=False``).
+        has spent its budget or is solved (``keep_checkpoints=False``); a run that stops any other way
+        (an exception, Ctrl-C under rl_zoo3, another callback) keeps them.
 
         :param episodes_per_epoch: Training episodes per epoch (50 in the paper).
         :param n_eval_episodes: Validation episodes after each epoch (10 in the paper).
@@ -207,7 +208,10 @@ class EpochEvalCallback(BaseCallback):
         self._collect_losses()
         if self.episodes >= (self.epoch + 1) * self.episodes_per_epoch and not self.solved:
             self._end_epoch()
-        if self.checkpoint_dir is not None and not self.keep_checkpoints:
+        # rl_zoo3 calls this from a ``finally`` as well, after a crash or Ctrl-C: the checkpoints are
+        # deleted only when the run is whole (its budget spent, or solved), never from an unfinished one.
+        whole = self.solved or self.model.num_timesteps >= self.model._total_timesteps
+        if self.checkpoint_dir is not None and not self.keep_checkpoints and whole:
             shutil.rmtree(self.checkpoint_dir, ignore_errors=True)
 
     def _collect_losses(self) -> None:

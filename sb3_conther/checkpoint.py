@@ -28,6 +28,7 @@ from typing import Any
 import cloudpickle
 import numpy as np
 import torch as th
+from gymnasium.utils import EzPickle
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
@@ -89,6 +90,29 @@ def _log_writers(env: VecEnv | None) -> list[Any]:
             )
         vec = getattr(vec, "venv", None)
     return found
+
+
+def _with_state(cls: type, state: dict[str, Any]) -> Any:
+    """An object of ``cls`` with ``state`` as its attributes, its ``__init__`` not run (see :class:`_StatePickler`)."""
+    obj = cls.__new__(cls)
+    obj.__dict__.update(state)
+    return obj
+
+
+class _StatePickler(cloudpickle.Pickler):
+    """
+    cloudpickle, except that an env using Gymnasium's ``EzPickle`` is pickled with its state.
+
+    ``EzPickle`` pickles only an env's constructor arguments and builds a new env from them when loaded:
+    every MuJoCo env of Gymnasium and Gymnasium-Robotics (FetchReach among them) would come back never
+    reset, its goal, physics and random generator gone, and the resumed run would fail or diverge at
+    its first step. Here such an env keeps its attributes (MuJoCo's model and data pickle as they are).
+    """
+
+    def reducer_override(self, obj: Any) -> Any:
+        if isinstance(obj, EzPickle) and not isinstance(obj, type):
+            return _with_state, (type(obj), obj.__dict__)
+        return super().reducer_override(obj)
 
 
 def _layers(env: VecEnv | None) -> list[Any] | None:
@@ -197,7 +221,7 @@ def save_checkpoint(
         for wrapper, _ in writers:
             wrapper.results_writer = None
         with open(tmp / "envs.pkl", "wb") as file:
-            cloudpickle.dump({name: _layers(env) for name, env in envs.items()}, file)
+            _StatePickler(file).dump({name: _layers(env) for name, env in envs.items()})
     finally:
         for wrapper, writer in writers:
             wrapper.results_writer = writer

@@ -88,3 +88,47 @@ def test_a_normalised_run_resumes_with_its_statistics(tmp_path, capsys) -> None:
         assert got.keys() == want.keys()
         for key in got:
             assert got[key] == pytest.approx(want[key], rel=1e-5, abs=1e-7), key
+
+
+class _FailsAt(gym.Wrapper):
+    """Raises in its ``steps``-th step while ``armed``: a crash in the middle of a run (the checkpoint keeps this wrapper)."""
+
+    armed = True
+
+    def __init__(self, env: gym.Env, steps: int) -> None:
+        super().__init__(env)
+        self.left = steps
+
+    def step(self, action):
+        self.left -= 1
+        if self.left == 0 and _FailsAt.armed:
+            raise RuntimeError("the simulator broke")
+        return self.env.step(action)
+
+
+def test_a_run_that_crashes_keeps_its_checkpoints(tmp_path, capsys) -> None:
+    checkpoints = tmp_path / "checkpoints"
+
+    def run() -> tuple[CONTHER, EpochEvalCallback]:
+        def make() -> gym.Env:
+            return ContextWindowWrapper(_FailsAt(Monitor(gym.make("UR3Reach-v0")), 150), 2)
+
+        model = _model(DummyVecEnv([make]), train_freq=(1, "episode"), gradient_steps=4)
+        callback = EpochEvalCallback(episodes_per_epoch=2, n_eval_episodes=1, checkpoint_dir=str(checkpoints))
+        try:  # what rl_zoo3 2.9.2's ExperimentManager.learn does around model.learn
+            model.learn(300, callback=[callback])
+        finally:
+            callback.on_training_end()
+        return model, callback
+
+    with pytest.raises(RuntimeError, match="the simulator broke"):
+        run()  # in epoch 2, after epoch 1's checkpoint
+    assert sorted(path.name for path in checkpoints.iterdir()) == ["epoch_0001"]
+    _FailsAt.armed = False  # mended
+    try:
+        model, callback = run()
+    finally:
+        _FailsAt.armed = True
+    assert "resuming from the end of epoch 1 (100 steps)" in capsys.readouterr().out
+    assert model.num_timesteps == 300 and [row["epoch"] for row in callback.history] == [1, 2, 3]
+    assert not checkpoints.exists()  # the whole run removes them

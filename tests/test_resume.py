@@ -125,3 +125,30 @@ def test_stops_when_solved(tmp_path: Path) -> None:
     assert finished(tmp_path / "run", epochs=25, stop_when_solved=3)
     assert not finished(tmp_path / "run", epochs=25, stop_when_solved=None)
     assert not finished(tmp_path / "run", epochs=25, stop_when_solved=4)
+
+
+def test_a_gymnasium_mujoco_env_comes_back_from_a_checkpoint_with_its_state(tmp_path: Path) -> None:
+    """
+    Gymnasium's MuJoCo envs (and Gymnasium-Robotics' FetchReach) pickle through EzPickle, which rebuilds a new,
+    never-reset env; the checkpoint keeps the env's physics, episode and random generator instead.
+    """
+    import gymnasium as gym
+    from stable_baselines3 import TD3
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_conther.checkpoint import load_checkpoint, save_checkpoint
+
+    env = DummyVecEnv([lambda: Monitor(gym.make("Reacher-v5"))])
+    model = TD3("MlpPolicy", env, learning_starts=20, buffer_size=500, policy_kwargs=dict(net_arch=[16]), seed=1)
+    model.learn(70)  # 20 steps into the second episode (50 steps each)
+    folder = save_checkpoint(tmp_path, 1, model, None, {})
+    original = model.get_env()
+    restored, _, _ = load_checkpoint(folder, model)
+    assert restored is not original
+    actions = np.random.default_rng(0).uniform(-1, 1, (60, 1, 2)).astype(np.float32)
+    for action in actions:  # across the episode's end: the auto-reset draws from the restored generator too
+        obs, reward, done, _ = original.step(action)
+        obs_restored, reward_restored, done_restored, _ = restored.step(action)
+        np.testing.assert_array_equal(obs_restored, obs)
+        assert (reward_restored, done_restored) == (reward, done)
