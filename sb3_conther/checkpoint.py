@@ -94,7 +94,7 @@ def _log_writers(env: VecEnv | None) -> list[Any]:
 
 def _with_state(cls: type, state: dict[str, Any]) -> Any:
     """An object of ``cls`` with ``state`` as its attributes, its ``__init__`` not run (see :class:`_StatePickler`)."""
-    obj = object.__new__(cls)
+    obj: Any = object.__new__(cls)
     obj.__dict__.update(state)
     return obj
 
