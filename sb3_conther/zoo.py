@@ -43,12 +43,12 @@ TRANSFORMER_KEYS = frozenset({*TUNED_TRANSFORMER_SETTINGS, "context_len"})
 NESTED_KEYS = ("policy_kwargs", "replay_buffer_kwargs")
 
 
-def register() -> None:
-    """Make ``--algo conther`` and the context YAMLs work in rl_zoo3 (see :mod:`sb3_conther.zoo_patches`)."""
+def register(command: str | None = None) -> None:
+    """Make ``--algo conther`` and the context YAMLs work in rl_zoo3 for ``command`` (see :mod:`sb3_conther.zoo_patches`)."""
     import conther_envs  # noqa: F401  (registers the UR3 envs; --gym-packages conther_envs does the same)
     from sb3_conther import zoo_patches
 
-    zoo_patches.install()
+    zoo_patches.install(command)
 
 
 # ---------------------------------------------------------------------------------------------- Optuna
@@ -340,7 +340,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     exit_with_parent()  # started by a comparison or study worker: do not outlive it
     if args and args[0] == "record_video":
         offscreen_gl()  # before register() imports MuJoCo
-    register()
+    register(args[0] if args else None)
     commands = _commands()
     if not args or args[0] not in commands:
         given = args[0] if args else "nothing"

@@ -4,7 +4,8 @@ Every write sb3_conther makes into rl_zoo3 (2.9.2), in one place, each where rl_
 What rl_zoo3 does offer is used instead of patching: dotted class names in YAML (``env_wrapper``,
 ``callback``, ``policy``, resolved by its own ``get_wrapper_class`` / ``get_callback_list`` /
 ``get_class_by_name``), ``--gym-packages``, and subclassing ``ExperimentManager``. What remains is
-four table or module entries, listed in :data:`PATCHES`. Each names the rl_zoo3 2.9.2 code it
+four table or module entries and, for enjoy and record_video, one more value of the first, listed
+in :data:`PATCHES`. Each names the rl_zoo3 2.9.2 code it
 stands in for and carries a ``check`` that ``tests/test_zoo_patches.py`` runs: when rl_zoo3 changes
 underneath, that test fails with the patch's name and what moved, before a user's run breaks.
 """
@@ -105,6 +106,20 @@ def _check_algos() -> None:
     _source_has(rl_zoo3.exp_manager.ExperimentManager.setup_experiment, "ALGOS[self.algo](", "algos")
 
 
+#: rl_zoo3 2.9.2's own list of algorithms that enjoy and record_video load with a replay buffer of one row.
+PLAY_OFF_POLICY = 'off_policy_algos = ["qrdqn", "dqn", "ddpg", "sac", "her", "td3", "tqc"]'
+
+
+def _check_playing() -> None:
+    import rl_zoo3.enjoy
+    import rl_zoo3.record_video
+
+    for obj in (rl_zoo3.enjoy.enjoy, rl_zoo3.record_video):
+        _source_has(obj, PLAY_OFF_POLICY, "playing")
+        _source_has(obj, "kwargs.update(dict(buffer_size=1))", "playing")
+        _source_has(obj, "ALGOS[algo].load(model_path", "playing")
+
+
 def _check_experiment_manager() -> None:
     import rl_zoo3.exp_manager
     import rl_zoo3.train
@@ -146,6 +161,34 @@ def _install_algos() -> None:
     rl_zoo3.utils.ALGOS["conther"] = CONTHER
 
 
+def _playing_class() -> type:
+    from sb3_conther.conther import CONTHER
+
+    class PlayingCONTHER(CONTHER):
+        """CONTHER as enjoy and record_video load it: a replay buffer of one row, as rl_zoo3 does for TD3."""
+
+        @classmethod
+        def load(cls, path: Any, env: Any = None, **kwargs: Any) -> Any:  # type: ignore[override]
+            kwargs.setdefault("buffer_size", 1)  # the trained policy plays; nothing is stored or sampled
+            return super().load(path, env=env, **kwargs)
+
+    return PlayingCONTHER
+
+
+def _install_playing() -> None:
+    """
+    For ``enjoy`` and ``record_video`` only (after 'algos'): ``--algo conther`` loads with a buffer of one row.
+
+    rl_zoo3 gives ``buffer_size=1`` to the off-policy algorithms in a list local to each command
+    (:data:`PLAY_OFF_POLICY`), which has no 'conther': without this, the trained model's million-row
+    buffer is allocated to play 100 steps (about 130 MB and 4 s on UR3Reach). ``train`` keeps
+    ``CONTHER`` itself, so ``--trained-agent`` continues with the buffer it was trained with.
+    """
+    import rl_zoo3.utils
+
+    rl_zoo3.utils.ALGOS["conther"] = _playing_class()
+
+
 def _install_experiment_manager() -> None:
     import rl_zoo3.train
 
@@ -183,6 +226,8 @@ class ZooPatch:
     why: str
     install: Callable[[], None]
     check: Callable[[], None]
+    #: The zoo_plugin.py commands it is for; empty: all of them.
+    commands: tuple[str, ...] = ()
 
 
 PATCHES: tuple[ZooPatch, ...] = (
@@ -194,6 +239,16 @@ PATCHES: tuple[ZooPatch, ...] = (
         "each command builds its parser.",
         _install_algos,
         _check_algos,
+    ),
+    ZooPatch(
+        "playing",
+        "rl_zoo3/enjoy.py:127,177-179 and record_video.py:71,108-110: `off_policy_algos`, a list local to each "
+        "command, whose algorithms load with buffer_size=1",
+        "the list cannot be reached from outside; for these two commands only, the 'algos' entry becomes a "
+        "CONTHER whose load defaults to buffer_size=1.",
+        _install_playing,
+        _check_playing,
+        commands=("enjoy", "record_video"),
     ),
     ZooPatch(
         "experiment_manager",
@@ -223,7 +278,8 @@ PATCHES: tuple[ZooPatch, ...] = (
 )
 
 
-def install() -> None:
-    """Apply every patch (idempotent)."""
+def install(command: str | None = None) -> None:
+    """Apply every patch for ``command`` (None: those for every command), in order (idempotent)."""
     for patch in PATCHES:
-        patch.install()
+        if not patch.commands or command in patch.commands:
+            patch.install()

@@ -147,3 +147,35 @@ def test_tensorboard_through_the_zoo_holds_the_epoch_metrics(tmp_path: Path) -> 
     assert len(penalty) == len(q_term) == 2
     for p, q, loss in zip(penalty, q_term, losses, strict=True):
         assert p.value >= 0 and loss.value == pytest.approx(p.value - q.value, abs=1e-4)
+
+
+def test_enjoy_and_record_video_load_conther_with_a_buffer_of_one_row(tmp_path: Path) -> None:
+    env = ContextWindowWrapper(gym.make("UR3Reach-v0"), context_len=2)
+    trained = CONTHER(
+        "ContextTransformerPolicy",
+        env,
+        replay_buffer_class=ContextHerReplayBuffer,
+        policy_kwargs=dict(d_model=16, n_heads=2, n_layers=1, ff_dim=16, net_arch=[16]),
+        buffer_size=5_000,
+        learning_starts=50,
+        seed=0,
+    )
+    trained.learn(60)
+    trained.save(tmp_path / "model.zip")
+    register("train")
+    assert rl_zoo3.utils.ALGOS["conther"] is CONTHER  # train (and --trained-agent) keep the buffer
+    for command in ("enjoy", "record_video"):
+        register(command)
+        playing = rl_zoo3.utils.ALGOS["conther"]
+        assert playing is not CONTHER and issubclass(playing, CONTHER)
+        model = playing.load(tmp_path / "model.zip", env=env)
+        assert model.buffer_size == 1 and model.replay_buffer.buffer_size == 1
+        assert playing.load(tmp_path / "model.zip", env=env, buffer_size=7).buffer_size == 7  # a caller's value wins
+        obs, _ = env.reset(seed=4)
+        for _ in range(5):
+            action, _ = model.predict(obs, deterministic=True)
+            np.testing.assert_array_equal(action, trained.predict(obs, deterministic=True)[0])
+            obs, *_ = env.step(action)
+    register()
+    assert rl_zoo3.utils.ALGOS["conther"] is CONTHER
+    assert CONTHER.load(tmp_path / "model.zip", env=env).buffer_size == 5_000
