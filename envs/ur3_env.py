@@ -289,6 +289,13 @@ class MujocoUR3Env(GoalEnv):
             self._viewer.sync()
         return None
 
+    def __getstate__(self) -> dict[str, Any]:
+        # Pickled (an epoch checkpoint): without the renderer's OpenGL context or the viewer's window
+        # and threads; render() makes them again.
+        state = self.__dict__.copy()
+        state.update(_renderer=None, _viewer=None, _viewer_threads=[])
+        return state
+
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()

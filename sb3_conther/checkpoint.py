@@ -99,6 +99,19 @@ def _with_state(cls: type, state: dict[str, Any]) -> Any:
     return obj
 
 
+def _nothing() -> None:
+    return None
+
+
+#: (module, class) of the objects that hold an OpenGL context or a window: MuJoCo's renderer and
+#: Gymnasium's MuJoCo viewers (its MujocoRenderer makes a new one at the next render()).
+VIEWERS = {
+    ("mujoco.rendering.classic.renderer", "Renderer"),
+    ("mujoco.renderer", "Renderer"),
+    ("gymnasium.envs.mujoco.mujoco_rendering", "BaseRender"),
+}
+
+
 class _StatePickler(cloudpickle.Pickler):
     """
     cloudpickle, except that an env using Gymnasium's ``EzPickle`` is pickled with its state.
@@ -106,12 +119,18 @@ class _StatePickler(cloudpickle.Pickler):
     ``EzPickle`` pickles only an env's constructor arguments and builds a new env from them when loaded:
     every MuJoCo env of Gymnasium and Gymnasium-Robotics (FetchReach among them) would come back never
     reset, its goal, physics and random generator gone, and the resumed run would fail or diverge at
-    its first step. Here such an env keeps its attributes (MuJoCo's model and data pickle as they are).
+    its first step. Here such an env keeps its attributes (MuJoCo's model and data pickle as they are);
+    a viewer it rendered through (:data:`VIEWERS`, an OpenGL context that cannot be pickled) comes
+    back as None, and is made again at the next ``render()``.
     """
 
     def reducer_override(self, obj: Any) -> Any:
-        if isinstance(obj, EzPickle) and not isinstance(obj, type):
+        if isinstance(obj, type):
+            return super().reducer_override(obj)
+        if isinstance(obj, EzPickle):
             return _with_state, (type(obj), obj.__dict__)
+        if any((cls.__module__, cls.__name__) in VIEWERS for cls in type(obj).__mro__):
+            return _nothing, ()
         return super().reducer_override(obj)
 
 

@@ -152,3 +152,40 @@ def test_a_gymnasium_mujoco_env_comes_back_from_a_checkpoint_with_its_state(tmp_
         obs_restored, reward_restored, done_restored, _ = restored.step(action)
         np.testing.assert_array_equal(obs_restored, obs)
         assert (reward_restored, done_restored) == (reward, done)
+
+
+_RENDERED_SCRIPT = """
+import sys
+import tempfile
+import gymnasium as gym
+import numpy as np
+from stable_baselines3 import TD3
+from stable_baselines3.common.vec_env import DummyVecEnv
+import conther_envs
+from sb3_conther.checkpoint import load_checkpoint, save_checkpoint
+
+for name in ("Reacher-v5", "UR3Reach-v0"):
+    env = DummyVecEnv([lambda: gym.make(name, render_mode="rgb_array", width=96, height=64)])
+    policy = "MultiInputPolicy" if name.startswith("UR3") else "MlpPolicy"
+    model = TD3(policy, env, learning_starts=20, buffer_size=200, policy_kwargs=dict(net_arch=[8]), seed=0)
+    model.learn(30)
+    assert env.envs[0].render().std() > 10  # a live OpenGL context in the env, as a video callback leaves it
+    with tempfile.TemporaryDirectory() as folder:
+        restored, _, _ = load_checkpoint(save_checkpoint(folder, 1, model, None, {}), model)
+    action = np.zeros((1, *env.action_space.shape), dtype=np.float32)
+    first = lambda obs: obs["observation"] if isinstance(obs, dict) else obs
+    np.testing.assert_array_equal(first(restored.step(action)[0]), first(env.step(action)[0]))
+    frame = restored.envs[0].render()  # a new context, made at the first render after loading
+    assert frame.shape == (64, 96, 3) and frame.std() > 10, name
+    print(name, "rendered after loading")
+"""
+
+
+def test_an_env_that_has_rendered_is_checkpointed_without_its_opengl_context() -> None:
+    result = subprocess.run(
+        [sys.executable, "-c", _RENDERED_SCRIPT], env={**ENV, "MUJOCO_GL": "egl"}, capture_output=True, text=True, timeout=300
+    )
+    if result.returncode != 0 and "OpenGL" in result.stderr and "ctypes" not in result.stderr:
+        pytest.skip(f"No OpenGL backend for offscreen rendering: {result.stderr[-300:]}")
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.count("rendered after loading") == 2
