@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import os
 import shutil
+import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -20,7 +21,7 @@ from stable_baselines3.common.vec_env import (
     unwrap_vec_normalize,
 )
 
-from sb3_conther.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from sb3_conther.checkpoint import EnvsNotPicklable, latest_checkpoint, load_checkpoint, save_checkpoint
 from sb3_conther.wrappers import ContextWindowWrapper, window_len_of
 
 #: Columns of ``epochs.csv``, one row per epoch.
@@ -97,6 +98,7 @@ class EpochEvalCallback(BaseCallback):
         if stop_when_solved is not None and stop_when_solved < 1:
             raise ValueError(f"stop_when_solved must be None or >= 1 epochs, got {stop_when_solved}.")
         self.checkpoint_dir = checkpoint_dir
+        self._checkpointing = True  # False once the envs turned out not to pickle
         self.keep_checkpoints = keep_checkpoints
         self.stop_when_solved = stop_when_solved
         self.solved = False
@@ -296,5 +298,15 @@ class EpochEvalCallback(BaseCallback):
             self.solved = all(r["final_success_rate"] == 1.0 for r in self.history[-streak:])
             if self.solved and self.verbose:
                 print(f"solved: final-step success 1.0 for {streak} epochs in a row; training stops", flush=True)
-        if self.checkpoint_dir is not None:
-            self._save_checkpoint()
+        if self.checkpoint_dir is not None and self._checkpointing:
+            try:
+                self._save_checkpoint()
+            except EnvsNotPicklable as error:
+                # Training goes on: the run loses only the chance to resume after a crash.
+                self._checkpointing = False
+                warnings.warn(
+                    f"sb3_conther: no epoch checkpoints from epoch {self.epoch} on, {error}; this run goes on "
+                    "but cannot resume after a crash (a run resumes only from a checkpoint). Make the env "
+                    "picklable (no open files, locks or GL contexts kept between steps) to have them.",
+                    stacklevel=2,
+                )

@@ -57,6 +57,10 @@ class CheckpointError(RuntimeError):
     """A checkpoint folder that cannot be used (missing, incomplete or corrupt files)."""
 
 
+class EnvsNotPicklable(CheckpointError):
+    """The run's envs cannot be pickled into a checkpoint (an attribute that pickle refuses)."""
+
+
 def _sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as file:
@@ -241,6 +245,9 @@ def save_checkpoint(
             wrapper.results_writer = None
         with open(tmp / "envs.pkl", "wb") as file:
             _StatePickler(file).dump({name: _layers(env) for name, env in envs.items()})
+    except (pickle.PicklingError, TypeError, ValueError, AttributeError) as error:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise EnvsNotPicklable(f"the envs do not pickle ({type(error).__name__}: {error})") from error
     finally:
         for wrapper, writer in writers:
             wrapper.results_writer = writer

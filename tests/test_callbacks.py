@@ -132,3 +132,29 @@ def test_a_run_that_crashes_keeps_its_checkpoints(tmp_path, capsys) -> None:
     assert "resuming from the end of epoch 1 (100 steps)" in capsys.readouterr().out
     assert model.num_timesteps == 300 and [row["epoch"] for row in callback.history] == [1, 2, 3]
     assert not checkpoints.exists()  # the whole run removes them
+
+
+class _HoldsALock(gym.Wrapper):
+    """An env with an attribute pickle refuses (a lock), as some simulators keep."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        import threading
+
+        self.lock = threading.Lock()
+
+
+def test_a_run_whose_env_does_not_pickle_goes_on_without_checkpoints(tmp_path) -> None:
+    checkpoints = tmp_path / "checkpoints"
+    model = _model(
+        DummyVecEnv([lambda: ContextWindowWrapper(_HoldsALock(Monitor(gym.make("UR3Reach-v0"))), 2)]),
+        train_freq=(1, "episode"),
+        gradient_steps=2,
+    )
+    callback = EpochEvalCallback(
+        episodes_per_epoch=2, n_eval_episodes=1, checkpoint_dir=str(checkpoints), keep_checkpoints=True
+    )
+    with pytest.warns(UserWarning, match=r"no epoch checkpoints from epoch 1 on, the envs do not pickle \(TypeError: .*lock"):
+        model.learn(200, callback=callback)
+    assert model.num_timesteps == 200 and [row["epoch"] for row in callback.history] == [1, 2]
+    assert list(checkpoints.iterdir()) == []  # no half-written epoch_0001.tmp left behind
