@@ -241,6 +241,7 @@ def run_cell(study: Study, cell: Cell, runs: Path, threads: int = 1) -> float:
         extra_hyperparams=[*study.overrides, *cell.overrides],
     )
     n_timesteps = cell.epochs * study.episodes_per_epoch * compare.episode_steps(cell.task)
+    resumes_from = resume_epoch(compare.run_dir(args.out, cell.variant, cell.seed))
     gflops = matmul_gflops()
     start = time.perf_counter()
     message = compare.run_one(args, cell.variant, cell.seed, n_timesteps, cell.epochs)  # type: ignore[arg-type]
@@ -251,10 +252,19 @@ def run_cell(study: Study, cell: Cell, runs: Path, threads: int = 1) -> float:
         raise RuntimeError(f"{cell.key}: {len(values['epoch'])} of {cell.epochs} epochs after training; see {args.out}")
     compute = written.with_suffix(".json")
     if "trained" in message or not compute.is_file():  # a kept run keeps the compute of its training
-        compute.write_text(
-            json.dumps({"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads}) + "\n"
-        )
+        # A resumed run's wall time covers the epochs after its checkpoint only: say how many.
+        timed = len(values["epoch"]) - resumes_from
+        info = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads}
+        compute.write_text(json.dumps({**info, "epochs": len(values["epoch"]), "epochs_timed": timed}) + "\n")
     return float(np.mean(values["success_rate"][-5:]))
+
+
+def resume_epoch(folder: Path) -> int:
+    """The epoch a run in ``folder`` continues from: its newest whole checkpoint's, 0 without one."""
+    from sb3_conther.checkpoint import checked, latest_checkpoint
+
+    latest = latest_checkpoint(folder / "checkpoints", verbose=0)
+    return checked(latest) if latest is not None else 0
 
 
 def work(study: Study, storage: str, runs: Path, heartbeat: int = 60, grace: int | None = None, poll: float = 5.0) -> int:
@@ -492,7 +502,11 @@ def compute_table(study: Study) -> str:
     for path in sorted(study.results.glob("*/*/seed_*.json")):
         info = json.loads(path.read_text())
         key = f"{path.parent.parent.name}/{path.parent.name}/{path.stem}"
-        lines.append(f"| {key} | {info['wall_s'] / 60:.1f} | {info['matmul_gflops']:.0f} |")
+        wall = f"{info['wall_s'] / 60:.1f}"
+        epochs, timed = info.get("epochs"), info.get("epochs_timed")
+        if epochs and timed and timed < epochs:  # resumed: scaled to the whole run, and said so
+            wall = f"{info['wall_s'] / 60 * epochs / timed:.1f} (from {timed} of {epochs} epochs, resumed)"
+        lines.append(f"| {key} | {wall} | {info['matmul_gflops']:.0f} |")
     return "\n".join(lines) if len(lines) > 2 else ""
 
 

@@ -104,6 +104,24 @@ def test_a_group_with_nothing_finished_gets_no_empty_table(tmp_path: Path) -> No
     )
 
 
+def test_a_resumed_runs_wall_time_is_scaled_to_the_whole_run_and_marked(tmp_path: Path) -> None:
+    loaded = study.Study.load(
+        write_study(tmp_path, "s", [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [0, 1]}], 25)
+    )
+    folder = tmp_path / "results" / "UR3Reach-v0" / "conther_v1"
+    folder.mkdir(parents=True)
+    runs = {"seed_0": (1500.0, 25, 25), "seed_1": (1200.0, 25, 20), "seed_2": (3000.0, None, None)}  # seed_2: 0.3.0's files
+    for seed, (wall, epochs, timed) in runs.items():
+        info = {"wall_s": wall, "matmul_gflops": 35.0, "torch_threads": 1}
+        if epochs is not None:
+            info.update(epochs=epochs, epochs_timed=timed)
+        (folder / f"{seed}.json").write_text(json.dumps(info))
+    lines = study.compute_table(loaded).splitlines()
+    assert "| UR3Reach-v0/conther_v1/seed_0 | 25.0 | 35 |" in lines
+    assert "| UR3Reach-v0/conther_v1/seed_1 | 25.0 (from 20 of 25 epochs, resumed) | 35 |" in lines  # 20 min x 25/20
+    assert "| UR3Reach-v0/conther_v1/seed_2 | 50.0 | 35 |" in lines
+
+
 def test_the_papers_headline_numbers_are_quoted_for_point_reaching_only(tmp_path: Path) -> None:
     # The same two committed runs, filed once as UR3Reach-v0 and once as UR3Circle-v0.
     groups = [{"task": task, "variants": ["conther_v1", "td3_her"], "seeds": [0]} for task in ("UR3Reach-v0", "UR3Circle-v0")]
@@ -135,6 +153,7 @@ def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
         assert [row["episodes"] for row in rows] == ["2", "4"]
         compute = json.loads((results / variant / "seed_0.json").read_text())
         assert compute["wall_s"] > 0 and compute["matmul_gflops"] > 0
+        assert compute["epochs"] == compute["epochs_timed"] == 2  # trained in one go
         (config,) = (runs / "grid" / "UR3Reach-v0" / variant / "seed_0").glob("*/*/UR3Reach-v0/config.yml")
         settings = dict(yaml.load(config.read_text(), Loader=yaml.UnsafeLoader))
         assert settings["gamma"] == 0.9 and settings["batch_size"] == 32, settings  # group, then study overrides
@@ -199,6 +218,9 @@ def test_a_dead_workers_run_is_resumed_by_another_once(tmp_path: Path) -> None:
     assert len(resumed) <= 1 and set(resumed) <= {"1", "2"}, log[-3000:]
     rows = list(csv.DictReader(open(tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_5.csv")))
     assert [row["epoch"] for row in rows] == ["1", "2", "3"]
+    # Its wall time is the second worker's, over the epochs after the checkpoint, and says so.
+    compute = json.loads((tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_5.json").read_text())
+    assert compute["epochs"] == 3 and compute["epochs_timed"] == 3 - (int(resumed[0]) if resumed else 0)
     assert [row["episodes"] for row in rows] == ["2", "4", "6"]
     # One stale trial, failed by the second worker, and its one retry, complete: nothing lost, nothing twice.
     assert trial_states(spec, storage) == {"UR3Reach-v0/conther_v1/seed_5": ["FAIL", "COMPLETE"]}
