@@ -37,6 +37,22 @@ from sb3_conther.wrappers import check_goal_space
 POLICY_ALIAS = "ContextTransformerPolicy"
 
 
+def actor_reads(actions: th.Tensor) -> bool:
+    """
+    Whether a critic ``forward`` on ``actions`` is an actor loss's: the actions carry a gradient.
+
+    SAC's and sb3-contrib TQC's ``train`` read the critic through ``forward`` with the actor's actions
+    and step only the actor's optimizer on that loss; the critic's parameter gradients it computes
+    are zeroed before the next critic step. Those of the heads cost little, but an encoder's are a
+    whole transformer backward, so the critics encode such a batch under ``no_grad``. The values and
+    the actor's gradient are the same: the features enter the heads the same way, and the actions
+    join after the encoder. The critic loss (buffer actions) and the targets (``no_grad``) are not
+    affected. Set ``ContextCritic.detach_encoders_for_actor = False`` for gradients of the encoders
+    from such a loss.
+    """
+    return actions.requires_grad
+
+
 class ContextCritic(BaseModel):
     """
     Critics with one context encoder per Q-network (CONTHER, section II-C), for TD3, SAC and TQC.
@@ -118,6 +134,12 @@ class ContextCritic(BaseModel):
         """Each network's (batch, width) output in the interface of the algorithm: a tuple, or TQC's stack."""
         return q_values if self.n_quantiles is None else th.stack(q_values, dim=1)
 
+    #: In ``forward``, encode under ``no_grad`` when the actions carry a gradient (see :func:`actor_reads`).
+    detach_encoders_for_actor: bool = True
+
+    def _encoders_need_grad(self, actions: th.Tensor) -> bool:
+        return th.is_grad_enabled() and not (self.detach_encoders_for_actor and actor_reads(actions))
+
     def forward(self, obs: PyTorchObs, actions: th.Tensor) -> Any:
         """
         :param obs: Observation.
@@ -125,11 +147,10 @@ class ContextCritic(BaseModel):
         :return: One (batch, 1) tensor per critic, or with ``n_quantiles`` one (batch, n_critics, n_quantiles).
         """
         obs = self._preprocess(obs)
+        with th.set_grad_enabled(self._encoders_need_grad(actions)):
+            features = [extractor(obs) for extractor in self.features_extractors]
         return self._outputs(
-            tuple(
-                q_net(th.cat([extractor(obs), actions], dim=1))
-                for extractor, q_net in zip(self.features_extractors, self.q_networks, strict=True)
-            )
+            tuple(q_net(th.cat([feat, actions], dim=1)) for feat, q_net in zip(features, self.q_networks, strict=True))
         )
 
     def all_q_forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
@@ -394,7 +415,8 @@ class BatchedContextCritic(ContextCritic):
 
     def forward(self, obs: PyTorchObs, actions: th.Tensor) -> Any:
         every = slice(None)
-        encoded, last_step = self._encode(obs, every)
+        with th.set_grad_enabled(self._encoders_need_grad(actions)):
+            encoded, last_step = self._encode(obs, every)
         return self._outputs(self._q_values(encoded, last_step, actions, every, frozen=False).unbind(0))
 
     def all_q_forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:

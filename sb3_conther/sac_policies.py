@@ -31,8 +31,8 @@ class TransformerSACPolicy(ContextPolicyMixin, SACPolicy):  # type: ignore[misc]
     The actor is SAC's squashed Gaussian (tanh of a diagonal Gaussian) reading the window through its own
     ``ContextTransformerExtractor``; each of the ``n_critics`` Q-networks has its own encoder and head,
     the action joining at the head's input (``ContextCritic``), as in ``TransformerTD3Policy``. gSDE
-    (``use_sde=True``) is not supported; SAC's actor loss reads the critic through ``forward``, so the
-    critic's parameter gradients are computed there and discarded, as upstream.
+    (``use_sde=True``) is not supported. SAC's actor loss reads the critic through ``forward``; the
+    critics then encode without gradients (``actor_reads``), which upstream's would compute and discard.
 
     A windowed space needs ``replay_buffer_class=ContextHerReplayBuffer``. SB3's ``HerReplayBuffer``
     cannot relabel windows, and SAC and TQC build the buffer with no hook that shows it to the policy,

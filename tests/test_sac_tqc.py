@@ -307,3 +307,39 @@ def test_windowed_space_with_plain_her_buffer_is_refused_at_construction(algo_cl
     model = algo_class("ContextTransformerPolicy", make_env(None), policy_kwargs=dict(SMALL), **kwargs)
     model.learn(80)
     assert type(model.replay_buffer) is HerReplayBuffer and model.replay_buffer.size() == 80
+
+
+@pytest.mark.parametrize("algo", list(ALGOS))
+@pytest.mark.parametrize("batched_critics", [True, False])
+def test_the_actor_loss_reads_the_critics_without_encoder_gradients(algo: str, batched_critics: bool) -> None:
+    """SAC's and TQC's actor loss calls critic.forward: the encoders are skipped in backward, the training is unchanged."""
+    models = []
+    for detach in (True, False):
+        model = make_model(algo, 3, policy_kwargs=dict(batched_critics=batched_critics), train_freq=(1, "episode"))
+        model.policy.critic.detach_encoders_for_actor = detach
+        model.learn(120)  # 4 episodes, each trained after the second
+        models.append(model)
+    detached, upstream = (model.policy.state_dict() for model in models)
+    assert models[0]._n_updates == models[1]._n_updates > 0
+    for key in upstream:  # every parameter, actor and critics alike, bit for bit
+        assert th.equal(detached[key], upstream[key]), key
+    # One actor-loss read: the heads get their (discarded) gradients, the encoders none.
+    critic = models[0].policy.critic
+    obs = as_tensors(window_batch(3, 8))
+    actions = th.zeros(8, ACTION_DIM, requires_grad=True)
+    critic.zero_grad(set_to_none=True)
+    out = critic(obs, actions)
+    values = out if isinstance(out, th.Tensor) else th.cat(out, dim=1)
+    values.sum().backward()
+    assert actions.grad is not None and actions.grad.abs().sum() > 0
+    encoder_grads = [p.grad for name, p in critic.named_parameters() if "encoder" in name or "features_extractors" in name]
+    head_grads = [
+        p.grad for name, p in critic.named_parameters() if "encoder" not in name and "features_extractors" not in name
+    ]
+    assert encoder_grads and all(grad is None for grad in encoder_grads)
+    assert head_grads and all(grad is not None for grad in head_grads)
+    # The critic loss (buffer actions, no gradient on them) still trains the encoders.
+    critic.zero_grad(set_to_none=True)
+    out = critic(obs, th.zeros(8, ACTION_DIM))
+    (out if isinstance(out, th.Tensor) else th.cat(out, dim=1)).sum().backward()
+    assert all(p.grad is not None for p in critic.parameters())
