@@ -19,6 +19,7 @@ it; the distance to it is the overhead left.
     python benchmarks/update.py --threads 1 --compare-plain
     python benchmarks/update.py --d-model 128 --n-layers 2
     python benchmarks/update.py --algos td3 sac tqc   # "x base": each context step over its algorithm's MLP step
+    python benchmarks/update.py --algos sac tqc --compare-encoder-backward   # and the actor loss as before 0.3.0
 """
 
 from __future__ import annotations
@@ -127,6 +128,11 @@ def main() -> None:
         "--compare-plain", action="store_true", help="also time CONTHER with per-critic modules (batched_critics=False)"
     )
     parser.add_argument(
+        "--compare-encoder-backward",
+        action="store_true",
+        help="also time SAC/TQC context with the actor loss's backward through the critics' encoders (as before 0.3.0)",
+    )
+    parser.add_argument(
         "--algos",
         nargs="+",
         choices=("td3", "sac", "tqc"),
@@ -165,6 +171,11 @@ def main() -> None:
             models[mlp_name] = algo_class("MultiInputPolicy", env, policy_kwargs=mlp, **common)
             models[context_name] = algo_class("ContextTransformerPolicy", env, policy_kwargs=policy_kwargs, **common)
             base.update({mlp_name: mlp_name, context_name: mlp_name})
+            if args.compare_encoder_backward:
+                backward_name = f"{algo.upper()} context, encoder backward"
+                models[backward_name] = algo_class("ContextTransformerPolicy", env, policy_kwargs=policy_kwargs, **common)
+                models[backward_name].policy.critic.detach_encoders_for_actor = False  # type: ignore[union-attr]
+                base[backward_name] = mlp_name
     flops: dict[str, float] = {}
     for name, model in models.items():
         assert isinstance(model.replay_buffer, DictReplayBuffer)
