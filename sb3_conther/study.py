@@ -261,10 +261,10 @@ def run_cell(study: Study, cell: Cell, runs: Path, threads: int = 1) -> float:
 
 def resume_epoch(folder: Path) -> int:
     """The epoch a run in ``folder`` continues from: its newest whole checkpoint's, 0 without one."""
-    from sb3_conther.checkpoint import checked, latest_checkpoint
+    from sb3_conther.checkpoint import latest_checkpoint
 
-    latest = latest_checkpoint(folder / "checkpoints", verbose=0)
-    return checked(latest) if latest is not None else 0
+    latest = latest_checkpoint(folder / "checkpoints", verbose=0)  # checked: epoch_<n>, whole
+    return int(latest.name.removeprefix("epoch_")) if latest is not None else 0
 
 
 def work(study: Study, storage: str, runs: Path, heartbeat: int = 60, grace: int | None = None, poll: float = 5.0) -> int:
