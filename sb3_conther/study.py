@@ -17,10 +17,12 @@ study keeps in git.
 The queue is Optuna's RDB storage with heartbeats (local default: ``sqlite:///<runs>/<study>/study.db``;
 several machines: any SQLAlchemy URL they can all reach). A worker that dies mid-run stops beating; once
 its trial is older than the grace period, the next worker to look fails it, Optuna's
-``RetryFailedTrialCallback`` queues a copy, and whoever takes the copy continues the run from its last
-epoch checkpoint: with the run folders on a shared file system from any machine, else on the same one
-(elsewhere it restarts from epoch 1). A run is never trained by two processes at once: the training
-process exits when its worker dies (:func:`sb3_conther.compare.exit_with_parent`).
+``RetryHeartbeatStaleTrialCallback`` queues a copy, and whoever takes the copy continues the run from its
+last epoch checkpoint: with the run folders on a shared file system from any machine, else on the same
+one (elsewhere it restarts from epoch 1). Optuna queues the copy last; ``run``, started with no run in
+progress, puts the waiting runs back in the study file's order (:func:`order_queue`). A run is never
+trained by two processes at once: the training process exits when its worker dies
+(:func:`sb3_conther.compare.exit_with_parent`).
 
 ``report`` reads the committed CSVs alone and writes, per group, the table (mean and 95 % percentile-
 bootstrap intervals over seeds) and the learning curves; ``--docs`` also rewrites the study's block in
@@ -210,6 +212,34 @@ def enqueue(study: Study, optuna_study: Any) -> list[str]:
             optuna_study.enqueue_trial({}, user_attrs={"cell": cell.key})
             added.append(cell.key)
     return added
+
+
+def order_queue(study: Study, optuna_study: Any) -> list[str] | None:
+    """
+    With no run in progress, give the waiting trials their runs in the study file's order; return that order.
+
+    A dead worker's run comes back as a copy that Optuna queues last (it hands out the oldest waiting
+    trial first), behind the later seeds, though its checkpoint is the furthest along. With no trial
+    running after the dead ones are failed, no worker is taking trials, and the waiting trials' ``cell``
+    attributes can be handed out again in the study's (seed-major) order. With a run in progress the
+    queue is left as it is (None): a worker could be taking one of those trials as they are rewritten.
+    """
+    import optuna
+    from optuna.trial import TrialState
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        optuna.storages.fail_stale_trials(optuna_study)  # dead workers' runs come back as WAITING copies
+    if optuna_study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        return None
+    waiting = [t for t in optuna_study.get_trials(deepcopy=False, states=(TrialState.WAITING,)) if "cell" in t.user_attrs]
+    waiting.sort(key=lambda trial: trial._trial_id)  # the order Optuna's RDB storage pops them in
+    rank = {cell.key: i for i, cell in enumerate(study.cells())}
+    keys = sorted((trial.user_attrs["cell"] for trial in waiting), key=lambda key: rank.get(key, len(rank)))
+    for trial, key in zip(waiting, keys, strict=True):
+        if trial.user_attrs["cell"] != key:
+            optuna_study._storage.set_trial_user_attr(trial._trial_id, "cell", key)
+    return keys
 
 
 def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
@@ -630,8 +660,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         finished = work(study, storage, args.runs, args.heartbeat, args.grace)
         print(f"[{study.name}] worker {os.getpid()}: {finished} runs finished")
         return
-    added = enqueue(study, open_study(study, storage, args.heartbeat, args.grace))
-    print(f"[{study.name}] queued {len(added)} runs on {storage}; starting {args.workers} workers")
+    optuna_study = open_study(study, storage, args.heartbeat, args.grace)
+    added = enqueue(study, optuna_study)
+    ordered = order_queue(study, optuna_study)
+    order = "in the study's order" if ordered is not None else "order kept: a run is in progress"
+    print(f"[{study.name}] queued {len(added)} runs on {storage} ({order}); starting {args.workers} workers")
     worker = [sys.executable, "-m", "sb3_conther.study", "work", str(args.study), "--runs", str(args.runs)]
     worker += ["--storage", storage, "--heartbeat", str(args.heartbeat)] + (["--grace", str(args.grace)] if args.grace else [])
     processes = [subprocess.Popen(worker) for _ in range(max(1, args.workers))]

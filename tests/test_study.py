@@ -171,6 +171,36 @@ def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
     assert "queued 0 runs" in again.stdout
 
 
+def test_a_dead_workers_run_goes_back_to_its_place_in_the_queue(tmp_path: Path) -> None:
+    from optuna.trial import TrialState
+
+    spec = write_study(tmp_path, "order", [{"task": "UR3Reach-v0", "variants": ["conther_v1", "td3_her"], "seeds": [0, 1]}], 2)
+    loaded = study.Study.load(spec)
+    storage = study.default_storage(loaded, tmp_path / "runs")
+    optuna_study = study.open_study(loaded, storage, heartbeat=1, grace=1)
+    keys = study.enqueue(loaded, optuna_study)
+    assert keys == [f"UR3Reach-v0/{v}/seed_{s}" for s in (0, 1) for v in ("conther_v1", "td3_her")]
+
+    def waiting() -> list[str]:
+        trials = optuna_study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+        return [t.user_attrs["cell"] for t in sorted(trials, key=lambda t: t._trial_id)]
+
+    # A worker takes the first run, beats once, and dies.
+    with pytest.warns(UserWarning, match="Heartbeat"):  # Optuna's: ask() stands in for the worker's optimize()
+        trial = optuna_study.ask()
+    assert trial.user_attrs["cell"] == keys[0]
+    optuna_study._storage.record_heartbeat(trial._trial_id)
+    time.sleep(2.5)  # past the grace period
+    assert study.order_queue(loaded, optuna_study) == keys
+    assert trial_states(spec, storage)[keys[0]] == ["FAIL", "WAITING"]  # its retry copy...
+    assert waiting() == keys  # ...is handed out first again, not after seed 1
+    with pytest.warns(UserWarning, match="Heartbeat"):
+        assert optuna_study.ask().user_attrs["cell"] == keys[0]
+    # With a run in progress (a live worker could be taking trials), the queue is left as it is.
+    assert study.order_queue(loaded, optuna_study) is None
+    assert waiting() == keys[1:]
+
+
 def _processes_mentioning(text: str) -> list[int]:
     found = []
     for entry in Path("/proc").iterdir():
