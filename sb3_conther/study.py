@@ -214,6 +214,15 @@ def enqueue(study: Study, optuna_study: Any) -> list[str]:
     return added
 
 
+def fail_dead_runs(optuna_study: Any) -> None:
+    """Fail the trials of workers that stopped beating: their runs come back as WAITING copies."""
+    import optuna
+
+    with warnings.catch_warnings():  # "experimental" since Optuna 2.9; used as documented
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        optuna.storages.fail_stale_trials(optuna_study)
+
+
 def order_queue(study: Study, optuna_study: Any) -> list[str] | None:
     """
     With no run in progress, give the waiting trials their runs in the study file's order; return that order.
@@ -224,12 +233,9 @@ def order_queue(study: Study, optuna_study: Any) -> list[str] | None:
     attributes can be handed out again in the study's (seed-major) order. With a run in progress the
     queue is left as it is (None): a worker could be taking one of those trials as they are rewritten.
     """
-    import optuna
     from optuna.trial import TrialState
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        optuna.storages.fail_stale_trials(optuna_study)  # dead workers' runs come back as WAITING copies
+    fail_dead_runs(optuna_study)
     if optuna_study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         return None
     waiting = [t for t in optuna_study.get_trials(deepcopy=False, states=(TrialState.WAITING,)) if "cell" in t.user_attrs]
@@ -323,7 +329,7 @@ def work(study: Study, storage: str, runs: Path, heartbeat: int = 60, grace: int
 
     while True:
         if not optuna_study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
-            optuna.storages.fail_stale_trials(optuna_study)  # dead workers' runs come back as WAITING copies
+            fail_dead_runs(optuna_study)
             if not optuna_study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
                 if not optuna_study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
                     return done
