@@ -7,6 +7,7 @@
     python -m sb3_conther.study report studies/reach.yml --docs docs/results.md
 
 A study file (``studies/*.yml``) names its runs; ``run`` puts every one of them that has not finished
+(no completed trial, and no CSV with all its epochs in the results), or those that ``--only`` selects,
 into an Optuna study (one enqueued trial per run, its key in the trial's ``cell`` user attribute) and
 starts workers that take trials from the queue. Each trial is one ``zoo_plugin.py train`` run through
 :func:`sb3_conther.compare.run_one`, in ``<runs>/<study>/<group>/<variant>/seed_<s>``, checkpointed at
@@ -41,6 +42,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from fnmatch import fnmatchcase
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -197,8 +199,39 @@ def open_study(study: Study, storage: str, heartbeat: int = 60, grace: int | Non
     return optuna.create_study(study_name=study.name, storage=rdb, direction="maximize", load_if_exists=True)
 
 
-def enqueue(study: Study, optuna_study: Any) -> list[str]:
-    """Queue every run that is neither finished, nor queued, nor running; return their keys."""
+def committed_csv(study: Study, cell: Cell) -> Path:
+    """Where ``cell``'s epochs CSV is kept in the study's results (the files in git)."""
+    return study.results / cell.group / cell.variant / f"seed_{cell.seed}.csv"
+
+
+def committed(study: Study, cell: Cell) -> bool:
+    """Whether the results already hold every epoch of ``cell``: the run is done, wherever it ran."""
+    path = committed_csv(study, cell)
+    return path.is_file() and len(compare.read_epochs(path).get("epoch", [])) >= cell.epochs
+
+
+def select(study: Study, only: Sequence[str] | None) -> list[Cell]:
+    """The study's runs whose keys match one of the ``only`` patterns (fnmatch; all runs without any)."""
+    cells = study.cells()
+    if not only:
+        return cells
+    chosen = [cell for cell in cells if any(fnmatchcase(cell.key, pattern) for pattern in only)]
+    if not chosen:
+        examples = ", ".join(cell.key for cell in cells[:3])
+        raise ValueError(
+            f"--only {' '.join(only)} matches none of study {study.name}'s {len(cells)} runs; a run's key is "
+            f"<group>/<variant>/seed_<s>, e.g. {examples} (patterns like '*/conther_v1/*' or '*/seed_2')"
+        )
+    return chosen
+
+
+def enqueue(study: Study, optuna_study: Any, only: Sequence[str] | None = None) -> list[str]:
+    """
+    Queue every run (of those ``only`` selects) that is neither finished, nor queued, nor running; return their keys.
+
+    A run is finished when its trial completed or when the study's results already hold all its epochs:
+    a checkout whose run folders and queue are gone (a new machine) queues only what its CSVs lack.
+    """
     from optuna.trial import TrialState
 
     taken = {
@@ -207,8 +240,8 @@ def enqueue(study: Study, optuna_study: Any) -> list[str]:
         if trial.state in (TrialState.COMPLETE, TrialState.WAITING, TrialState.RUNNING)
     }
     added = []
-    for cell in study.cells():
-        if cell.key not in taken:
+    for cell in select(study, only):
+        if cell.key not in taken and not committed(study, cell):
             optuna_study.enqueue_trial({}, user_attrs={"cell": cell.key})
             added.append(cell.key)
     return added
@@ -277,6 +310,10 @@ def run_cell(study: Study, cell: Cell, runs: Path, threads: int = 1) -> float:
         extra_hyperparams=[*study.overrides, *cell.overrides],
     )
     n_timesteps = cell.epochs * study.episodes_per_epoch * compare.episode_steps(cell.task)
+    kept = committed_csv(study, cell)
+    if committed(study, cell) and not compare.finished(compare.run_dir(args.out, cell.variant, cell.seed), cell.epochs):
+        # Queued before its CSV came in from elsewhere (another machine, a pull): the results decide.
+        return float(np.mean(compare.read_epochs(kept)["success_rate"][-5:]))
     resumes_from = resume_epoch(compare.run_dir(args.out, cell.variant, cell.seed))
     gflops = matmul_gflops()
     start = time.perf_counter()
@@ -598,13 +635,15 @@ def status(study: Study, storage: str, runs: Path | None = None) -> str:
     lines = []
     for cell in study.cells():
         name = state[cell.key].name.lower() if cell.key in state else "not queued"
+        if name != "complete" and committed(study, cell):
+            name = f"complete (its CSV is in the results, {cell.epochs} epochs)"
         if runs is not None and name != "complete":
             found = compare.find_epochs(compare.run_dir(runs / study.name / cell.group, cell.variant, cell.seed))
             done = len(compare.read_epochs(found).get("epoch", [])) if found is not None else 0
             if done:  # checkpointed epochs: a stopped run continues from here
                 name += f", {done} of {cell.epochs} epochs"
         lines.append(f"{cell.key}: {name}")
-    complete = sum(1 for s in state.values() if s == TrialState.COMPLETE)
+    complete = sum(1 for cell in study.cells() if state.get(cell.key) == TrialState.COMPLETE or committed(study, cell))
     lines.append(f"{complete} of {len(study.cells())} runs finished")
     return "\n".join(lines)
 
@@ -642,9 +681,18 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--heartbeat", type=int, default=60, help="seconds between a worker's heartbeats")
     parser.add_argument("--grace", type=int, default=None, help="seconds without a heartbeat before a run is retried")
     parser.add_argument("--docs", type=Path, default=None, help="report: also rewrite the study's block in this file")
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        metavar="PATTERN",
+        default=None,
+        help="run: queue only the runs whose key (<group>/<variant>/seed_<s>) matches a pattern, e.g. '*/seed_2'",
+    )
     args = parser.parse_args(argv)
     try:
         study = Study.load(args.study)
+        if args.only:
+            select(study, args.only)
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
     if args.command in ("run", "work"):
@@ -667,7 +715,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"[{study.name}] worker {os.getpid()}: {finished} runs finished")
         return
     optuna_study = open_study(study, storage, args.heartbeat, args.grace)
-    added = enqueue(study, optuna_study)
+    added = enqueue(study, optuna_study, args.only)
     ordered = order_queue(study, optuna_study)
     order = "in the study's order" if ordered is not None else "order kept: a run is in progress"
     print(f"[{study.name}] queued {len(added)} runs on {storage} ({order}); starting {args.workers} workers")

@@ -6,6 +6,7 @@ import csv
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -169,6 +170,42 @@ def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
     # Started again, the study has nothing to do and trains nothing.
     again = cli("run", str(spec), "--runs", str(runs), "--workers", "1")
     assert "queued 0 runs" in again.stdout
+    # On a new machine (no run folders, no queue) the committed CSVs alone say what is done.
+    shutil.rmtree(runs)
+    fresh = cli("run", str(spec), "--runs", str(runs), "--workers", "1")
+    assert "queued 0 runs" in fresh.stdout and "2 of 2 runs finished" in fresh.stdout
+    assert not (runs / "grid" / "UR3Reach-v0").exists()  # nothing trained
+
+
+def test_committed_csvs_decide_what_is_queued_and_only_selects_runs(tmp_path: Path) -> None:
+    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1", "td3_her"], "seeds": [0, 1, 2]}]
+    spec = write_study(tmp_path, "kept", groups, 3)
+    loaded = study.Study.load(spec)
+    header = "epoch,episodes,success_rate\n"
+    whole = tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_0.csv"
+    partial = tmp_path / "results" / "UR3Reach-v0" / "td3_her" / "seed_0.csv"
+    for path, rows in ((whole, ["1,2,0.2", "2,4,0.4", "3,6,0.9"]), (partial, ["1,2,0.1", "2,4,0.3"])):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(header + "\n".join(rows) + "\n")
+    assert study.committed(loaded, loaded.cells()[0]) and not study.committed(loaded, loaded.cells()[1])
+    optuna_study = study.open_study(loaded, study.default_storage(loaded, tmp_path / "runs"))
+    # --only: the seed-2 runs, then every run of td3_her; a run already queued is not queued twice.
+    assert study.enqueue(loaded, optuna_study, ["*/seed_2"]) == ["UR3Reach-v0/conther_v1/seed_2", "UR3Reach-v0/td3_her/seed_2"]
+    # A whole committed CSV is a finished run; the partial one (2 of 3 epochs) is queued again.
+    assert study.enqueue(loaded, optuna_study, ["*/td3_her/*"]) == ["UR3Reach-v0/td3_her/seed_0", "UR3Reach-v0/td3_her/seed_1"]
+    assert study.enqueue(loaded, optuna_study) == ["UR3Reach-v0/conther_v1/seed_1"]
+    lines = study.status(loaded, study.default_storage(loaded, tmp_path / "runs")).splitlines()
+    assert lines[0].startswith("UR3Reach-v0/conther_v1/seed_0: complete") and lines[1] == "UR3Reach-v0/td3_her/seed_0: waiting"
+    assert lines[-1] == "1 of 6 runs finished"
+    # A trial queued before its CSV came in (from another machine) takes it and trains nothing.
+    value = study.run_cell(loaded, loaded.cells()[0], tmp_path / "runs")
+    assert value == pytest.approx(np.mean([0.2, 0.4, 0.9]))
+    assert not (tmp_path / "runs" / "kept" / "UR3Reach-v0").exists()
+    with pytest.raises(ValueError, match=r"--only \*/seed_9 matches none of study kept's 6 runs.*'\*/seed_2'"):
+        study.select(loaded, ["*/seed_9"])
+    command = [sys.executable, "-m", "sb3_conther.study", "run", str(spec), "--only", "*/sac/*"]
+    result = subprocess.run(command, capture_output=True, text=True, env=ENV)
+    assert result.returncode == 2 and "matches none of study kept's 6 runs" in result.stderr
 
 
 def test_a_dead_workers_run_goes_back_to_its_place_in_the_queue(tmp_path: Path) -> None:
