@@ -310,10 +310,9 @@ def run_cell(study: Study, cell: Cell, runs: Path, threads: int = 1) -> float:
         extra_hyperparams=[*study.overrides, *cell.overrides],
     )
     n_timesteps = cell.epochs * study.episodes_per_epoch * compare.episode_steps(cell.task)
-    kept = committed_csv(study, cell)
     if committed(study, cell) and not compare.finished(compare.run_dir(args.out, cell.variant, cell.seed), cell.epochs):
         # Queued before its CSV came in from elsewhere (another machine, a pull): the results decide.
-        return float(np.mean(compare.read_epochs(kept)["success_rate"][-5:]))
+        return float(np.mean(compare.read_epochs(committed_csv(study, cell))["success_rate"][-5:]))
     resumes_from = resume_epoch(compare.run_dir(args.out, cell.variant, cell.seed))
     gflops = matmul_gflops()
     start = time.perf_counter()
@@ -637,7 +636,7 @@ def status(study: Study, storage: str, runs: Path | None = None) -> str:
         name = state[cell.key].name.lower() if cell.key in state else "not queued"
         if name != "complete" and committed(study, cell):
             name = f"complete (its CSV is in the results, {cell.epochs} epochs)"
-        if runs is not None and name != "complete":
+        if runs is not None and not name.startswith("complete"):
             found = compare.find_epochs(compare.run_dir(runs / study.name / cell.group, cell.variant, cell.seed))
             done = len(compare.read_epochs(found).get("epoch", [])) if found is not None else 0
             if done:  # checkpointed epochs: a stopped run continues from here
