@@ -623,7 +623,6 @@ def update_docs(study: Study, text: str, docs: Path) -> None:
 
 def status(study: Study, storage: str, runs: Path | None = None) -> str:
     """One line per run: its queue state, and for a run with a folder under ``runs``, its epochs done."""
-    from optuna.trial import TrialState
 
     optuna_study = open_study(study, storage)
     trials = optuna_study.get_trials(deepcopy=False)
@@ -632,17 +631,18 @@ def status(study: Study, storage: str, runs: Path | None = None) -> str:
         if "cell" in trial.user_attrs:
             state[trial.user_attrs["cell"]] = trial.state
     lines = []
+    complete = 0
     for cell in study.cells():
         name = state[cell.key].name.lower() if cell.key in state else "not queued"
         if name != "complete" and committed(study, cell):
             name = f"complete (its CSV is in the results, {cell.epochs} epochs)"
+        complete += name.startswith("complete")
         if runs is not None and not name.startswith("complete"):
             found = compare.find_epochs(compare.run_dir(runs / study.name / cell.group, cell.variant, cell.seed))
             done = len(compare.read_epochs(found).get("epoch", [])) if found is not None else 0
             if done:  # checkpointed epochs: a stopped run continues from here
                 name += f", {done} of {cell.epochs} epochs"
         lines.append(f"{cell.key}: {name}")
-    complete = sum(1 for cell in study.cells() if state.get(cell.key) == TrialState.COMPLETE or committed(study, cell))
     lines.append(f"{complete} of {len(study.cells())} runs finished")
     return "\n".join(lines)
 
