@@ -623,7 +623,6 @@ def update_docs(study: Study, text: str, docs: Path) -> None:
 
 def status(study: Study, storage: str, runs: Path | None = None) -> str:
     """One line per run: its queue state, and for a run with a folder under ``runs``, its epochs done."""
-
     optuna_study = open_study(study, storage)
     trials = optuna_study.get_trials(deepcopy=False)
     state = {}
