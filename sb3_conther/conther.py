@@ -19,6 +19,7 @@ from stable_baselines3.td3 import TD3
 from stable_baselines3.td3.policies import MlpPolicy, MultiInputPolicy, TD3Policy
 from torch.nn import functional as F
 
+from sb3_conther.mlp_policies import MLP_POLICY_ALIAS, MlpTD3Policy
 from sb3_conther.policies import POLICY_ALIAS, ContextCritic, TransformerTD3Policy
 from sb3_conther.wrappers import window_len_of
 
@@ -144,6 +145,7 @@ class CONTHER(TD3):
         "MlpPolicy": MlpPolicy,
         "MultiInputPolicy": MultiInputPolicy,
         POLICY_ALIAS: TransformerTD3Policy,
+        MLP_POLICY_ALIAS: MlpTD3Policy,
     }
 
     def __init__(

@@ -66,8 +66,19 @@ VARIANT_ALGOS = {"sb3_td3_her": "td3", "tqc_context": "tqc", "sb3_tqc_her": "tqc
 PAIRS = (("conther_v1", "td3_her"), ("conther_v1", "sb3_td3_her"), ("tqc_context", "sb3_tqc_her"))
 #: The paper's baselines, against whose mean and best CONTHER-v1's gain is reported (section IV-B).
 PAPER_BASELINES = ("conther_v0", "td3_context", "td3_her", "td3")
-STUDY_KEYS = {"study", "results", "epochs", "episodes_per_epoch", "eval_episodes", "hyperparams", "overrides", "groups"}
-GROUP_KEYS = {"name", "task", "variants", "seeds", "env_kwargs", "epochs", "algo", "overrides"}
+STUDY_KEYS = {
+    "study",
+    "results",
+    "epochs",
+    "episodes_per_epoch",
+    "eval_episodes",
+    "hyperparams",
+    "overrides",
+    "groups",
+    "factors",
+    "contrasts",
+}
+GROUP_KEYS = {"name", "task", "variants", "seeds", "env_kwargs", "epochs", "algo", "overrides", "reuse", "levels"}
 DOCS_BEGIN, DOCS_END = "<!-- study {name}: begin (python -m sb3_conther.study report) -->", "<!-- study {name}: end -->"
 
 
@@ -102,6 +113,16 @@ class Study:
     eval_episodes: int = 10
     hyperparams: Path = compare.HYPERPARAMS
     overrides: list[str] = field(default_factory=list)
+    #: A factorial design: factor name -> its levels; each group names its ``levels`` (see :func:`factorial_report`).
+    factors: dict[str, list[str]] = field(default_factory=dict)
+    #: Pairs of groups whose difference the report gives, (ours, baseline).
+    contrasts: list[tuple[str, str]] = field(default_factory=list)
+    #: Groups whose runs another study already holds: group name -> that study's ``<results>/<group>`` folder.
+    reused: dict[str, Path] = field(default_factory=dict)
+
+    def group_results(self, group: str) -> Path:
+        """The folder of a group's CSVs: ``<results>/<group>``, or the other study's folder it reuses."""
+        return self.reused.get(group, self.results / group)
 
     @classmethod
     def load(cls, path: str | Path) -> Study:
@@ -129,9 +150,26 @@ class Study:
             eval_episodes=int(spec.get("eval_episodes", 10)),
             hyperparams=hyperparams if hyperparams.is_absolute() else root / hyperparams,
             overrides=[str(item) for item in spec.get("overrides", [])],
+            factors={str(name): [str(level) for level in levels] for name, levels in (spec.get("factors") or {}).items()},
         )
+        for group in study.groups:
+            if isinstance(group, dict) and group.get("reuse"):
+                folder = Path(str(group["reuse"]))
+                study.reused[str(group.get("name", group.get("task")))] = folder if folder.is_absolute() else root / folder
         study.cells()  # checks the groups
+        study.contrasts = study._checked_contrasts(spec.get("contrasts") or [], path)
         return study
+
+    def _checked_contrasts(self, contrasts: Any, path: Path) -> list[tuple[str, str]]:
+        names = {str(group.get("name", group["task"])) for group in self.groups}
+        checked = []
+        for pair in contrasts:
+            if not (isinstance(pair, list) and len(pair) == 2 and all(str(item) in names for item in pair)):
+                raise ValueError(
+                    f"{path}: a contrast is a pair of group names, [ours, baseline], from {sorted(names)}; got {pair!r}"
+                )
+            checked.append((str(pair[0]), str(pair[1])))
+        return checked
 
     def cells(self) -> list[Cell]:
         cells: list[Cell] = []
@@ -152,6 +190,18 @@ class Study:
                     f'e.g. ["gamma:0.95"]; got {overrides!r}'
                 )
             variants = list(group.get("variants", ["conther_v1", "td3_her"]))
+            levels = group.get("levels") or {}
+            if self.factors and (set(levels) != set(self.factors) or not isinstance(levels, dict)):
+                raise ValueError(
+                    f"{where}: 'levels' names a level of every factor ({', '.join(self.factors)}), e.g. "
+                    f"{ {name: values[0] for name, values in self.factors.items()} }; got {levels!r}"
+                )
+            if self.factors and len(variants) != 1:
+                raise ValueError(f"{where}: in a factorial study a group is one cell: give it one variant, got {variants}")
+            if group.get("reuse") and (group.get("overrides") or group.get("algo")):
+                raise ValueError(
+                    f"{where}: a group that reuses another study's runs trains nothing: drop its overrides and algo"
+                )
             for variant in variants:
                 if not (self.hyperparams / f"{variant}.yml").is_file():
                     found = sorted(p.stem for p in self.hyperparams.glob("*.yml"))
@@ -163,6 +213,8 @@ class Study:
                     algo = str(group.get("algo", VARIANT_ALGOS.get(variant, "conther")))
                     name = str(group.get("name", task))
                     cells.append(Cell(name, task, variant, int(seed), algo, int(epochs), env_kwargs, tuple(overrides)))
+        # Seed-major across groups too: a study stopped part-way has every group at its first seeds.
+        cells.sort(key=lambda cell: cell.seed)
         keys = [cell.key for cell in cells]
         repeated = sorted({key for key in keys if keys.count(key) > 1})
         if repeated:
@@ -200,8 +252,8 @@ def open_study(study: Study, storage: str, heartbeat: int = 60, grace: int | Non
 
 
 def committed_csv(study: Study, cell: Cell) -> Path:
-    """Where ``cell``'s epochs CSV is kept in the study's results (the files in git)."""
-    return study.results / cell.group / cell.variant / f"seed_{cell.seed}.csv"
+    """Where ``cell``'s epochs CSV is kept in the study's results, or in those of the study it reuses (the files in git)."""
+    return study.group_results(cell.group) / cell.variant / f"seed_{cell.seed}.csv"
 
 
 def committed(study: Study, cell: Cell) -> bool:
@@ -241,7 +293,7 @@ def enqueue(study: Study, optuna_study: Any, only: Sequence[str] | None = None) 
     }
     added = []
     for cell in select(study, only):
-        if cell.key not in taken and not committed(study, cell):
+        if cell.key not in taken and cell.group not in study.reused and not committed(study, cell):
             optuna_study.enqueue_trial({}, user_attrs={"cell": cell.key})
             added.append(cell.key)
     return added
@@ -295,6 +347,8 @@ def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
 
 def run_cell(study: Study, cell: Cell, runs: Path, threads: int = 1) -> float:
     """Train (or continue, or keep) one run, copy its CSV into the results, return its last-5 success rate."""
+    if cell.group in study.reused:
+        raise RuntimeError(f"{cell.key} reuses the runs in {study.reused[cell.group]}; train it in the study that holds them")
     args = SimpleNamespace(
         out=runs / study.name / cell.group,
         algo=cell.algo,
@@ -421,11 +475,11 @@ def run_metrics(values: dict[str, np.ndarray], last: int = 5, threshold: float =
     }
 
 
-def read_results(results: Path, group: str, epochs: int) -> tuple[dict[str, dict[int, dict[str, np.ndarray]]], list[str]]:
-    """Finished runs per variant and seed from ``results/<group>/<variant>/seed_<s>.csv``, and the partial ones."""
+def read_results(folder: Path, epochs: int) -> tuple[dict[str, dict[int, dict[str, np.ndarray]]], list[str]]:
+    """Finished runs per variant and seed from a group's ``<folder>/<variant>/seed_<s>.csv``, and the partial ones."""
     finished: dict[str, dict[int, dict[str, np.ndarray]]] = {}
     partial = []
-    for path in sorted((results / group).glob("*/seed_*.csv")):
+    for path in sorted(folder.glob("*/seed_*.csv")):
         values = compare.read_epochs(path)
         variant, seed = path.parent.name, int(path.stem.removeprefix("seed_"))
         if values and len(values["epoch"]) >= epochs:
@@ -451,7 +505,7 @@ def _order(variants: Sequence[str]) -> list[str]:
 
 def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5) -> tuple[str, dict[str, Any]]:
     """The Markdown table of one group, from its CSVs alone, and the numbers behind it."""
-    finished, partial = read_results(study.results, group, epochs)
+    finished, partial = read_results(study.group_results(group), epochs)
     name = f"**{task}**" if group == task else f"**{group}** ({task})"
     lines = [
         f"{name}: {epochs} epochs of {study.episodes_per_epoch} episodes, "
@@ -523,11 +577,7 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
     if partial:
         lines += ["", f"Not in the table (unfinished): {', '.join(partial)}."]
     declared = [c for c in study.cells() if c.group == group]
-    missing = [
-        f"{c.variant}/seed_{c.seed}"
-        for c in declared
-        if not (study.results / c.group / c.variant / f"seed_{c.seed}.csv").is_file()
-    ]
+    missing = [f"{c.variant}/seed_{c.seed}" for c in declared if not committed_csv(study, c).is_file()]
     if missing:
         lines += ["", f"No results yet (queued or running): {', '.join(missing)}."]
     return "\n".join(lines), numbers
@@ -540,7 +590,7 @@ def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> P
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    finished, _ = read_results(study.results, group, epochs)
+    finished, _ = read_results(study.group_results(group), epochs)
     if not finished:
         return None
     panels = (("success_rate", "success rate (validation transitions)"), ("final_success_rate", "final-step success"))
@@ -568,6 +618,148 @@ def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> P
     return path
 
 
+def _cell_runs(study: Study, last: int) -> dict[str, tuple[dict[str, str], dict[str, np.ndarray], list[int]]]:
+    """Per group of a factorial study: its levels, its finished runs' metrics (arrays over seeds) and their seeds."""
+    cells: dict[str, tuple[dict[str, str], dict[str, np.ndarray], list[int]]] = {}
+    for group in study.groups:
+        name = str(group.get("name", group["task"]))
+        task = str(group["task"])
+        epochs = int(group.get("epochs", study.epochs) or compare.PAPER_EPOCHS.get(task, 20))
+        finished, _ = read_results(study.group_results(name), epochs)
+        (variant,) = group["variants"]
+        runs = finished.get(str(variant), {})
+        metrics = [run_metrics(runs[seed], last) for seed in sorted(runs)]
+        arrays = {key: np.array([m[key] for m in metrics]) for key in ("success", "final")}
+        cells[name] = ({k: str(v) for k, v in group["levels"].items()}, arrays, sorted(runs))
+    return cells
+
+
+def _design(study: Study, cells: dict[str, Any]) -> list[str] | None:
+    """The groups of the full 2^k design in the order of its corners (first factor slowest), or None if one is missing."""
+    import itertools
+
+    by_levels = {tuple(levels[f] for f in study.factors): name for name, (levels, _, _) in cells.items()}
+    corners = list(itertools.product(*study.factors.values()))
+    if not all(corner in by_levels for corner in corners):
+        return None
+    return [by_levels[corner] for corner in corners]
+
+
+def factorial_report(study: Study, last: int = 5) -> str:
+    """
+    A factorial study's report, from the CSVs alone: every cell, each factor's main effect, the two-factor
+    interactions and the declared contrasts, each with its 95 % bootstrap interval over seeds.
+
+    The effects use the cells of the full design (each factor at its two declared levels). A main
+    effect is the mean over the cells at a factor's second level minus that at its first; an interaction
+    of two factors is how much the first's effect changes when the second goes from its first level to
+    its second (each simple effect averaged over the other factors). Seeds are resampled within each
+    cell; the cells are independent runs.
+    """
+    factors = study.factors
+    names = list(factors)
+    if any(len(levels) != 2 for levels in factors.values()):
+        raise ValueError(f"study {study.name}: the factorial report takes two levels per factor, got {factors}")
+    cells = _cell_runs(study, last)
+    lines = [
+        f"**{study.name}**: every cell of the design and the other arms, {study.eval_episodes} validation episodes per "
+        f"epoch; means over the last {last} epochs [95 % bootstrap interval over seeds]",
+        "",
+        "| cell | " + " | ".join(names) + " | seeds | success rate (paper's metric) | final-step success |",
+        "|---|" + "---|" * len(names) + "---|---|---|",
+    ]
+    for name, (levels, arrays, seeds) in cells.items():
+        if not seeds:
+            row = ["no finished run yet", "", ""]
+        else:
+            row = [f"{len(seeds)} ({', '.join(map(str, seeds))})"]
+            row += [_fmt(float(np.mean(arrays[k])), *bootstrap_interval([arrays[k]], _mean)) for k in ("success", "final")]
+        lines.append(f"| {name} | " + " | ".join(levels[f] for f in names) + " | " + " | ".join(row) + " |")
+    design = _design(study, cells)
+    samples = [cells[name][1]["success"] for name in design] if design else []
+    if not design or any(len(sample) < 2 for sample in samples):
+        lines += ["", "Effects: not yet (every cell of the full design needs at least two finished seeds)."]
+    else:
+        k = len(names)
+
+        def contrast(weights: np.ndarray) -> Any:
+            def statistic(*groups: np.ndarray, axis: int = -1) -> np.ndarray:
+                means = np.stack([np.mean(g, axis=axis) for g in groups])
+                return 100 * np.tensordot(weights, means, axes=(0, 0))
+
+            return statistic
+
+        # Corner i's level of factor f: bit (k - 1 - f) of i (itertools.product, first factor slowest).
+        signs = np.array([[1.0 if (i >> (k - 1 - f)) & 1 else -1.0 for f in range(k)] for i in range(2**k)])
+        lines += [
+            "",
+            f"Main effects, percentage points of success rate (second level minus first, over the {2**k} cells):",
+            "",
+        ]
+        for f, name in enumerate(names):
+            weights = signs[:, f] / 2 ** (k - 1)
+            value = float(contrast(weights)(*samples))
+            interval = bootstrap_interval(samples, contrast(weights))
+            lines.append(f"- {name} ({factors[name][0]} -> {factors[name][1]}): {_fmt(value, *interval, 1, True)}")
+        lines += ["", "Two-factor interactions (the change in the first factor's effect when the second changes), pp:", ""]
+        for f in range(k):
+            for g in range(f + 1, k):
+                weights = signs[:, f] * signs[:, g] / 2 ** (k - 2)
+                value = float(contrast(weights)(*samples))
+                low, high = bootstrap_interval(samples, contrast(weights))
+                clear = " (its interval excludes 0)" if low > 0 or high < 0 else ""
+                lines.append(f"- {names[f]} x {names[g]}: {_fmt(value, low, high, 1, True)}{clear}")
+    if study.contrasts:
+        lines += ["", "Contrasts, percentage points of success rate:", ""]
+
+        def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+            return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
+
+        for ours, other in study.contrasts:
+            a, b = cells[ours][1]["success"], cells[other][1]["success"]
+            text = _fmt(float(diff(a, b)), *bootstrap_interval([a, b], diff), 1, True) if len(a) and len(b) else "not yet"
+            lines.append(f"- {ours} minus {other}: {text}")
+    return "\n".join(lines)
+
+
+def plot_cells(study: Study, out: Path) -> Path | None:
+    """Success rate and final-step success of every group of a factorial study, mean over its seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves: dict[str, list[dict[str, np.ndarray]]] = {}
+    for group in study.groups:
+        name = str(group.get("name", group["task"]))
+        task = str(group["task"])
+        epochs = int(group.get("epochs", study.epochs) or compare.PAPER_EPOCHS.get(task, 20))
+        finished, _ = read_results(study.group_results(name), epochs)
+        runs = finished.get(str(group["variants"][0]), {})
+        if runs:
+            curves[name] = [runs[seed] for seed in sorted(runs)]
+    if not curves:
+        return None
+    panels = (("success_rate", "success rate (validation transitions)"), ("final_success_rate", "final-step success"))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        for index, (name, seeds) in enumerate(curves.items()):
+            mean = np.mean([run[key] for run in seeds], axis=0)
+            style = "-" if index < 10 else "--"
+            ax.plot(seeds[0]["timesteps"], mean, style, label=f"{name} ({compare.seeds_label(len(seeds))})")
+        ax.set_title(title)
+        ax.set_xlabel(f"env steps (an epoch is {study.episodes_per_epoch} episodes)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"{study.name}: mean over seeds")
+    fig.tight_layout()
+    path = out / "cells.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def compute_table(study: Study) -> str:
     """Wall time and machine speed per finished run, from the ``.json`` files beside the CSVs."""
     lines = ["| run | wall time (min) | matmul GFLOP/s at its start |", "|---|---|---|"]
@@ -583,12 +775,22 @@ def compute_table(study: Study) -> str:
 
 
 def report(study: Study, last: int = 5) -> str:
-    """Every group's table and figure, from the results' CSVs alone; writes ``<results>/summary.md``."""
+    """
+    Every group's table and figure (a factorial study: its cells and effects), from the CSVs alone.
+
+    Writes ``<results>/summary.md`` and returns its text.
+    """
     study.results.mkdir(parents=True, exist_ok=True)
     groups: dict[str, tuple[str, int]] = {}
     for cell in study.cells():
         groups.setdefault(cell.group, (cell.task, cell.epochs))
     parts = []
+    if study.factors:
+        parts.append(factorial_report(study, last))
+        figure = plot_cells(study, study.results)
+        if figure is not None:
+            parts.append(f"![learning curves]({figure.name})")
+        groups = {}
     for group, (task, epochs) in groups.items():
         table, _ = group_table(study, group, task, epochs, last)
         figure = plot_group(study, group, task, epochs, study.results)

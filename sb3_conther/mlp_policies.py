@@ -1,0 +1,172 @@
+"""
+MLP policies over a goal Dict, plain or windowed, with an optional LayerNorm after each hidden layer.
+
+``"ContextMlpPolicy"`` (TD3, DDPG, CONTHER, SAC, TQC once ``sb3_conther`` is imported) is the upstream
+``MultiInputPolicy`` of each algorithm: SB3's ``CombinedExtractor`` flattens every key of the
+observation and concatenates them, and MLP heads read the result. On a plain goal Dict that is SB3's
+network, parameter for parameter. On a ``ContextWindowWrapper`` space it is frame stacking: the
+(K+1, dim) windows of ``observation`` and ``desired_goal`` are flattened into one vector, with the
+current ``achieved_goal``; ``ContextHerReplayBuffer`` keeps every goal of the window consistent.
+
+``layer_norm=True`` puts a ``LayerNorm`` after every hidden linear layer, before its activation, in
+the actor and in every critic, as the LayerNorm critics and actors of RLPD (Ball et al. 2023), DroQ
+(Hiraoka et al. 2022) and BRO (Nauman et al. 2024) do. The layers are the ones the upstream policy
+built (same initial weights from the same seed); the norms are inserted between them, where SB3's
+``create_mlp(..., post_linear_modules=[nn.LayerNorm])`` would put them.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sb3_contrib import TQC
+from sb3_contrib.tqc.policies import MultiInputPolicy as TQCMultiInputPolicy
+from stable_baselines3 import DDPG, SAC, TD3
+from stable_baselines3.common.policies import BaseModel, BasePolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.sac.policies import MultiInputPolicy as SACMultiInputPolicy
+from stable_baselines3.td3.policies import MultiInputPolicy as TD3MultiInputPolicy
+from torch import nn
+
+from sb3_conther.buffers import check_replay_buffer_class
+from sb3_conther.policies import _algorithm_being_set_up
+from sb3_conther.wrappers import check_goal_space
+
+MLP_POLICY_ALIAS = "ContextMlpPolicy"
+
+
+def with_layer_norm(mlp: nn.Sequential, output_layer: bool = True) -> nn.Sequential:
+    """
+    The layers of ``mlp`` with a ``LayerNorm`` after each hidden ``nn.Linear`` (before what follows it).
+
+    :param mlp: A stack of layers as SB3's ``create_mlp`` builds them.
+    :param output_layer: Whether the last linear layer is an output layer, which gets no norm (a
+        head with an output size); False for a trunk whose every linear layer is hidden (SAC's
+        ``latent_pi``).
+    :return: A new ``nn.Sequential`` holding the same layer objects and the norms.
+    """
+    layers = list(mlp)
+    linear = [i for i, layer in enumerate(layers) if isinstance(layer, nn.Linear)]
+    hidden = set(linear[:-1] if output_layer else linear)
+    stacked: list[nn.Module] = []
+    for i, layer in enumerate(layers):
+        stacked.append(layer)
+        if i in hidden:
+            assert isinstance(layer, nn.Linear)
+            stacked.append(nn.LayerNorm(layer.out_features, device=layer.weight.device))
+    return nn.Sequential(*stacked)
+
+
+def _normalize_critic(critic: BaseModel) -> None:
+    """LayerNorm in each of a critic's Q-networks (SB3's ``ContinuousCritic``, sb3-contrib's TQC ``Critic``)."""
+    networks: list[nn.Module] = critic.q_networks  # type: ignore[assignment]
+    for j, q_net in enumerate(networks):
+        assert isinstance(q_net, nn.Sequential)
+        normalized = with_layer_norm(q_net)
+        # Same name, same place in the module order: only the norms' entries are new in the state dict.
+        critic.add_module(f"qf{j}", normalized)
+        networks[j] = normalized
+
+
+class MlpPolicyMixin(BasePolicy):
+    """
+    What ``ContextMlpPolicy`` adds to an upstream ``MultiInputPolicy``: the checks and ``layer_norm``.
+
+    Placed before the upstream policy in the bases. ``_actor_trunk`` names the actor's stack of
+    layers that the norms go into, and ``_actor_trunk_has_output`` whether its last linear layer is
+    the output (TD3's ``mu``) or hidden (SAC's ``latent_pi``, followed by separate output layers).
+    """
+
+    layer_norm: bool
+    _actor_trunk = "mu"
+    _actor_trunk_has_output = True
+
+    def _mlp_arguments(self, observation_space: Any, layer_norm: bool) -> None:
+        """Check the space and the algorithm's buffer, and record ``layer_norm`` (before ``nn.Module.__init__``)."""
+        check_goal_space(observation_space, what=f"{type(self).__name__}'s observation space")
+        algorithm = _algorithm_being_set_up()
+        if algorithm is not None:
+            check_replay_buffer_class(getattr(algorithm, "replay_buffer_class", None), observation_space)
+        if not isinstance(layer_norm, bool):
+            raise TypeError(f"layer_norm is True or False (LayerNorm after each hidden layer or not), got {layer_norm!r}.")
+        self.layer_norm = layer_norm
+
+    def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> Any:
+        actor = super().make_actor(features_extractor)  # type: ignore[misc]
+        if self.layer_norm:
+            trunk = getattr(actor, self._actor_trunk)
+            setattr(actor, self._actor_trunk, with_layer_norm(trunk, output_layer=self._actor_trunk_has_output))
+        return actor
+
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> Any:
+        critic = super().make_critic(features_extractor)  # type: ignore[misc]
+        if self.layer_norm:
+            _normalize_critic(critic)
+        return critic
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data["layer_norm"] = self.layer_norm
+        return data
+
+
+class MlpTD3Policy(MlpPolicyMixin, TD3MultiInputPolicy):
+    """
+    ``"ContextMlpPolicy"`` for TD3, DDPG and CONTHER: SB3's TD3 ``MultiInputPolicy`` on a plain or windowed goal Dict.
+
+    :param observation_space: Goal-env Dict space (from ``ContextWindowWrapper`` or not).
+    :param action_space: Action space.
+    :param lr_schedule: Learning rate schedule.
+    :param layer_norm: A LayerNorm after each hidden layer of the actor and of every critic.
+    :param kwargs: SB3's TD3 ``MultiInputPolicy`` arguments (``net_arch``, ``activation_fn``, ``n_critics``, ...).
+    """
+
+    def __init__(self, observation_space: Any, action_space: Any, lr_schedule: Any, layer_norm: bool = False, **kwargs: Any):
+        self._mlp_arguments(observation_space, layer_norm)
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+
+
+class MlpSACPolicy(MlpPolicyMixin, SACMultiInputPolicy):
+    """
+    ``"ContextMlpPolicy"`` for SAC: SB3's SAC ``MultiInputPolicy`` on a plain or windowed goal Dict.
+
+    :param observation_space: Goal-env Dict space (from ``ContextWindowWrapper`` or not).
+    :param action_space: Action space.
+    :param lr_schedule: Learning rate schedule.
+    :param layer_norm: A LayerNorm after each hidden layer of the actor's trunk and of every critic.
+    :param kwargs: SB3's SAC ``MultiInputPolicy`` arguments.
+    """
+
+    _actor_trunk = "latent_pi"
+    _actor_trunk_has_output = False
+
+    def __init__(self, observation_space: Any, action_space: Any, lr_schedule: Any, layer_norm: bool = False, **kwargs: Any):
+        self._mlp_arguments(observation_space, layer_norm)
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+
+
+class MlpTQCPolicy(MlpPolicyMixin, TQCMultiInputPolicy):
+    """
+    ``"ContextMlpPolicy"`` for TQC: sb3-contrib's TQC ``MultiInputPolicy`` on a plain or windowed goal Dict.
+
+    :param observation_space: Goal-env Dict space (from ``ContextWindowWrapper`` or not).
+    :param action_space: Action space.
+    :param lr_schedule: Learning rate schedule.
+    :param layer_norm: A LayerNorm after each hidden layer of the actor's trunk and of every quantile critic.
+    :param kwargs: sb3-contrib's TQC ``MultiInputPolicy`` arguments.
+    """
+
+    _actor_trunk = "latent_pi"
+    _actor_trunk_has_output = False
+
+    def __init__(self, observation_space: Any, action_space: Any, lr_schedule: Any, layer_norm: bool = False, **kwargs: Any):
+        self._mlp_arguments(observation_space, layer_norm)
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+
+
+def register_mlp_policy_aliases() -> None:
+    """Make ``"ContextMlpPolicy"`` name these policies on SB3's TD3, DDPG and SAC and sb3-contrib's TQC."""
+    for algo in (TD3, DDPG):
+        algo.policy_aliases[MLP_POLICY_ALIAS] = MlpTD3Policy
+    SAC.policy_aliases[MLP_POLICY_ALIAS] = MlpSACPolicy
+    TQC.policy_aliases[MLP_POLICY_ALIAS] = MlpTQCPolicy
