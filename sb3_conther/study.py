@@ -172,7 +172,7 @@ class Study:
         return checked
 
     def cells(self) -> list[Cell]:
-        cells: list[Cell] = []
+        ranked: list[tuple[int, Cell]] = []
         for index, group in enumerate(self.groups):
             where = f"study {self.name}, group {index + 1}"
             if not isinstance(group, dict) or "task" not in group:
@@ -208,13 +208,16 @@ class Study:
                     raise ValueError(f"{where}: no hyperparams/{variant}.yml for variant '{variant}'; variants: {found}")
             # Seed-major: the queue runs every variant at a seed before the next seed, so that a study
             # stopped part-way compares all its variants on the same seeds (in the file's variant order).
-            for seed in group.get("seeds", [0, 1, 2]):
+            for rank, seed in enumerate(group.get("seeds", [0, 1, 2])):
                 for variant in variants:
                     algo = str(group.get("algo", VARIANT_ALGOS.get(variant, "conther")))
                     name = str(group.get("name", task))
-                    cells.append(Cell(name, task, variant, int(seed), algo, int(epochs), env_kwargs, tuple(overrides)))
-        # Seed-major across groups too: a study stopped part-way has every group at its first seeds.
-        cells.sort(key=lambda cell: cell.seed)
+                    cell = Cell(name, task, variant, int(seed), algo, int(epochs), env_kwargs, tuple(overrides))
+                    ranked.append((rank, cell))
+        # Seed-major across groups too (each group's n-th seed, then the next): a study stopped part-way
+        # has every group at its first seeds. The sort is stable: groups and variants keep the file's order.
+        ranked.sort(key=lambda item: item[0])
+        cells = [cell for _, cell in ranked]
         keys = [cell.key for cell in cells]
         repeated = sorted({key for key in keys if keys.count(key) > 1})
         if repeated:
