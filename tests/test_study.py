@@ -395,3 +395,88 @@ def test_a_task_this_venv_cannot_run_stops_the_study_before_anything_is_queued(t
         assert fetch.returncode != 0 and "Fetch tasks need mujoco < 3.12" in fetch.stderr
         assert "make setup-fetch" in fetch.stderr
         assert not runs.exists()
+
+
+def write_run(path: Path, success: float, epochs: int = 2) -> None:
+    """A run's epochs CSV whose every epoch has the same success rates."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    header = "epoch,timesteps,episodes,success_rate,final_success_rate,mean_reward,mean_episode_return,actor_loss,critic_loss"
+    rows = [f"{e},{e * 100},{e * 2},{success},{success},0,0,0,0" for e in range(1, epochs + 1)]
+    path.write_text("\n".join([header, *rows]) + "\n")
+
+
+def test_a_factorial_study_reports_cells_main_effects_interactions_and_contrasts(tmp_path: Path) -> None:
+    # Success of a cell: 0.2 + 0.3 [b1] + 0.1 [c1] + 0.2 [b1 and c1], seed s adds 0.01 s; a has no effect.
+    factors = {"a": ["a0", "a1"], "b": ["b0", "b1"], "c": ["c0", "c1"]}
+    groups, truth = [], {}
+    for a in (0, 1):
+        for b in (0, 1):
+            for c in (0, 1):
+                name = f"a{a}-b{b}-c{c}"
+                truth[name] = 0.2 + 0.3 * b + 0.1 * c + 0.2 * b * c
+                group = {"name": name, "task": "UR3Reach-v0", "variants": ["td3_her"], "seeds": [0, 1, 2]}
+                group["levels"] = {"a": f"a{a}", "b": f"b{b}", "c": f"c{c}"}
+                if name == "a0-b0-c0":  # held by another study: read there, never queued
+                    group["reuse"] = str(tmp_path / "other" / "UR3Reach-v0")
+                groups.append(group)
+    path = write_study(tmp_path, "fact", groups, 2)
+    spec = yaml.safe_load(path.read_text())
+    spec.update(factors=factors, contrasts=[["a1-b1-c1", "a0-b0-c0"]])
+    path.write_text(yaml.safe_dump(spec))
+    loaded = study.Study.load(path)
+    for name, value in truth.items():
+        folder = tmp_path / "other" / "UR3Reach-v0" if name == "a0-b0-c0" else tmp_path / "results" / name
+        for seed in (0, 1, 2):
+            write_run(folder / "td3_her" / f"seed_{seed}.csv", value + 0.01 * seed)
+    text = study.factorial_report(loaded)
+    lines = text.splitlines()
+    assert "| a0-b0-c0 | a0 | b0 | c0 | 3 (0, 1, 2) | 0.210 [0.200, 0.220] | 0.210 [0.200, 0.220] |" in lines
+    assert "| a1-b1-c1 | a1 | b1 | c1 | 3 (0, 1, 2) | 0.810 [0.800, 0.820] | 0.810 [0.800, 0.820] |" in lines
+    # By hand: b's main effect is 30 + 20/2 = 40 pp, c's 10 + 20/2 = 20 pp, a's 0; b x c is 20 pp.
+    effects = {line.split(":")[0]: line.split(": ")[1] for line in lines if line.startswith("- ")}
+    assert effects["- a (a0 -> a1)"].startswith("+0.0 [")
+    assert effects["- b (b0 -> b1)"].startswith("+40.0 [")
+    assert effects["- c (c0 -> c1)"].startswith("+20.0 [")
+    assert effects["- b x c"].startswith("+20.0 [") and effects["- b x c"].endswith("(its interval excludes 0)")
+    assert effects["- a x b"].startswith("+0.0 [") and "excludes" not in effects["- a x b"]
+    assert effects["- a1-b1-c1 minus a0-b0-c0"].startswith("+60.0 [")
+    # The reused run is finished, so nothing queues it; the others are queued.
+    optuna_study = study.open_study(loaded, f"sqlite:///{tmp_path / 'q.db'}")
+    added = study.enqueue(loaded, optuna_study)
+    assert not any(key.startswith("a0-b0-c0/") for key in added)
+    with pytest.raises(RuntimeError, match="reuses the runs in"):
+        study.run_cell(loaded, next(c for c in loaded.cells() if c.group == "a0-b0-c0"), tmp_path / "runs")
+
+
+def test_factorial_study_mistakes_say_what_to_change(tmp_path: Path) -> None:
+    group = {"name": "x", "task": "UR3Reach-v0", "variants": ["td3_her"], "seeds": [0], "levels": {"a": "a0"}}
+    path = write_study(tmp_path, "fact", [group], 2)
+    spec = yaml.safe_load(path.read_text())
+    for change, message in [
+        ({"factors": {"a": ["a0", "a1"], "b": ["b0", "b1"]}}, r"'levels' names a level of every factor \(a, b\)"),
+        ({"factors": {"a": ["a0", "a1"]}, "contrasts": [["x", "y"]]}, "a contrast is a pair of group names"),
+        (
+            {"factors": {"a": ["a0", "a1"]}, "groups": [{**group, "variants": ["td3_her", "conther_v1"]}]},
+            "a group is one cell: give it one variant",
+        ),
+        (
+            {"factors": {"a": ["a0", "a1"]}, "groups": [{**group, "reuse": "x", "overrides": ["gamma:0.9"]}]},
+            "trains nothing: drop its overrides",
+        ),
+    ]:
+        path.write_text(yaml.safe_dump({**spec, **change}))
+        with pytest.raises(ValueError, match=message):
+            study.Study.load(path)
+
+
+def test_the_decomposition_study_declares_the_full_factorial_and_reuses_the_reach_corners() -> None:
+    loaded = study.Study.load(ROOT / "studies" / "decomposition.yml")
+    cells = {group["name"]: group for group in loaded.groups}
+    assert study._design(loaded, study._cell_runs(loaded, 5)) is not None  # all 8 corners declared
+    reused = {name: cells[name]["variants"][0] for name in loaded.reused}
+    assert reused == {"mlp-td3-delayed": "sb3_td3_her", "transformer-paper-episode": "td3_her", "conther_v1": "conther_v1"}
+    for name in loaded.reused:
+        assert loaded.group_results(name) == ROOT / "docs" / "results" / "reach" / "UR3Reach-v0"
+    # 8 factorial + 2 LayerNorm + 1 frame stack, each at seeds 0-2, first seed 0 everywhere.
+    keys = [cell.key for cell in loaded.cells()]
+    assert len(keys) == 12 * 3 and all(key.endswith("seed_0") for key in keys[:12])
