@@ -3,7 +3,7 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-EXTRAS ?= tests
+EXTRAS ?= tests,cluster
 
 .PHONY: setup setup-fetch test test-slow lint type train reproduce compare relabel-fix dynamics-check diagnose bench pictures clean
 
@@ -23,7 +23,7 @@ setup: $(BIN)/.installed
 # A second venv for gymnasium-robotics' Fetch tasks (mujoco < 3.12; the UR3 tasks run there too):
 #   .venv-fetch/bin/python -m sb3_conther.study run studies/fetch.yml
 setup-fetch:
-	$(MAKE) setup VENV=.venv-fetch EXTRAS=tests,fetch
+	$(MAKE) setup VENV=.venv-fetch EXTRAS=tests,cluster,fetch
 
 test: setup
 	$(BIN)/python -m pytest -n 2 --dist loadfile -q

@@ -24,7 +24,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -177,7 +177,42 @@ def record_video(args: argparse.Namespace, variant: str, seed: int) -> Path:
     return videos[-1]
 
 
-def run_one(args: argparse.Namespace, variant: str, seed: int, n_timesteps: int, epochs: int) -> str:
+class RunStopped(RuntimeError):
+    """A training process stopped from outside (``run_one``'s ``should_stop``): the run was given up, not failed."""
+
+
+def _wait(process: subprocess.Popen, should_stop: Callable[[], str | None] | None) -> int:
+    """Wait for ``process``; stop it (SIGTERM, then SIGKILL after 10 s) as soon as ``should_stop`` gives a reason."""
+    while should_stop is not None:
+        try:
+            return process.wait(timeout=0.5)
+        except subprocess.TimeoutExpired:
+            reason = should_stop()
+            if reason is not None:
+                process.terminate()
+                try:
+                    process.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait()
+                raise RunStopped(reason) from None
+    return process.wait()
+
+
+def run_one(
+    args: argparse.Namespace,
+    variant: str,
+    seed: int,
+    n_timesteps: int,
+    epochs: int,
+    should_stop: Callable[[], str | None] | None = None,
+) -> str:
+    """
+    Train (or continue, or keep) one run through ``zoo_plugin.py train``; say which.
+
+    :param should_stop: Polled twice a second while the run trains: a reason (a string) stops the
+        training process and raises ``RunStopped`` (a study worker that lost its claim).
+    """
     folder = run_dir(args.out, variant, seed)
     if finished(folder, epochs, args.stop_when_solved):
         return f"{variant} seed {seed}: done before, kept"
@@ -189,12 +224,12 @@ def run_one(args: argparse.Namespace, variant: str, seed: int, n_timesteps: int,
     # study worker leaves no run training on its own, so whoever resumes it is the only one writing.
     env["SB3_CONTHER_PARENT_PID"] = str(os.getpid())
     if args.progress:  # one run in the foreground: its progress bar and epoch lines go to the terminal
-        result = subprocess.run(command, env=env)
+        returncode = _wait(subprocess.Popen(command, env=env), should_stop)
     else:
         with open(folder / "train.log", "a") as log:
-            result = subprocess.run(command, env=env, stdout=log, stderr=subprocess.STDOUT)
-    if result.returncode != 0:
-        raise RuntimeError(f"{variant} seed {seed} failed (exit {result.returncode}); see {folder / 'train.log'}")
+            returncode = _wait(subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT), should_stop)
+    if returncode != 0:
+        raise RuntimeError(f"{variant} seed {seed} failed (exit {returncode}); see {folder / 'train.log'}")
     return f"{variant} seed {seed}: trained"
 
 

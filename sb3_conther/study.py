@@ -1,33 +1,34 @@
-"""Studies: a declared grid of (task, env settings, variant, seed) runs, queued on Optuna's storage.
+"""Studies: a declared grid of (task, env settings, variant, seed) runs, queued in a SQL database.
 
     python -m sb3_conther.study run studies/reach.yml                 # local: sqlite, one worker per core
-    python -m sb3_conther.study run studies/reach.yml --workers 4 --storage postgresql://user@host/db
+    python -m sb3_conther.study run studies/reach.yml --workers 2 --storage postgresql://user@host/db
     python -m sb3_conther.study work studies/reach.yml --storage postgresql://user@host/db   # another machine
     python -m sb3_conther.study status studies/reach.yml
     python -m sb3_conther.study report studies/reach.yml --docs docs/results.md
 
-A study file (``studies/*.yml``) names its runs; ``run`` puts every one of them that has not finished
-(no completed trial, and no CSV with all its epochs in the results), or those that ``--only`` selects,
-into an Optuna study (one enqueued trial per run, its key in the trial's ``cell`` user attribute) and
-starts workers that take trials from the queue. Each trial is one ``zoo_plugin.py train`` run through
-:func:`sb3_conther.compare.run_one`, in ``<runs>/<study>/<group>/<variant>/seed_<s>``, checkpointed at
-every epoch end; when it finishes, its ``epochs.csv`` is copied to
-``<results>/<group>/<variant>/seed_<s>.csv`` (with a small ``.json`` of its compute), the files a
-study keeps in git.
+A study file (``studies/*.yml``) names its runs; ``run`` queues every one of them that has not finished
+(not complete in the queue, and no CSV with all its epochs in the results), or those that ``--only``
+selects, and starts workers that take runs from the queue in the study's order. Each run is one
+``zoo_plugin.py train`` through :func:`sb3_conther.compare.run_one`, in
+``<runs>/<study>/<group>/<variant>/seed_<s>``, checkpointed at every epoch end; when it finishes, its
+``epochs.csv`` is copied to ``<results>/<group>/<variant>/seed_<s>.csv`` (with a small ``.json`` of its
+compute), the files a study keeps in git.
 
-The queue is Optuna's RDB storage with heartbeats (local default: ``sqlite:///<runs>/<study>/study.db``;
-several machines: any SQLAlchemy URL they can all reach). A worker that dies mid-run stops beating; once
-its trial is older than the grace period, the next worker to look fails it, Optuna's
-``RetryHeartbeatStaleTrialCallback`` queues a copy, and whoever takes the copy continues the run from its
-last epoch checkpoint: with the run folders on a shared file system from any machine, else on the same
-one (elsewhere it restarts from epoch 1). Optuna queues the copy last; ``run``, started with no run in
-progress, puts the waiting runs back in the study file's order (:func:`order_queue`). A run is never
-trained by two processes at once: the training process exits when its worker dies
-(:func:`sb3_conther.compare.exit_with_parent`).
+The queue (:mod:`sb3_conther.run_queue`) is a table in any database SQLAlchemy reaches: by default
+``sqlite:///<runs>/<study>/study.db``; for several machines a PostgreSQL server they all reach
+(``pip install 'sb3-conther[cluster]'``). Claims, beats, the reaping of dead workers' runs and
+completion are single atomic statements: no run is queued twice, taken by two workers, or written
+into the results by a worker that no longer holds it. A worker that dies stops beating; once its beat
+is older than the grace period, the next worker to look puts the run back in its place in the queue,
+and whoever takes it continues from its last epoch checkpoint: with the run folders on a shared file
+system from any machine, else on the same one (elsewhere it starts again from epoch 1). The training
+process exits when its worker dies (:func:`sb3_conther.compare.exit_with_parent`), and is stopped when
+its worker loses the run or cannot reach the database for ``grace - heartbeat`` seconds.
 
 ``report`` reads the committed CSVs alone and writes, per group, the table (mean and 95 % percentile-
-bootstrap intervals over seeds) and the learning curves; ``--docs`` also rewrites the study's block in
-a Markdown file, so that the published tables are the recomputed ones.
+bootstrap intervals over seeds) and the learning curves, or for a study with ``factors`` its cells,
+main effects, interactions and contrasts; ``--docs`` also rewrites the study's block in a Markdown
+file, so that the published tables are the recomputed ones.
 """
 
 from __future__ import annotations
@@ -39,8 +40,7 @@ import os
 import subprocess
 import sys
 import time
-import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from fnmatch import fnmatchcase
 from pathlib import Path
@@ -49,8 +49,10 @@ from typing import Any
 
 import numpy as np
 import yaml
+from sqlalchemy.exc import OperationalError
 
 from sb3_conther import compare
+from sb3_conther.run_queue import Claim, Heartbeat, RunQueue, worker_name
 
 #: Variants beyond the paper's five, each with the algorithm it runs under.
 EXTRA_VARIANTS = {
@@ -234,24 +236,9 @@ def default_storage(study: Study, runs: Path) -> str:
     return f"sqlite:///{folder / 'study.db'}"
 
 
-def open_study(study: Study, storage: str, heartbeat: int = 60, grace: int | None = None) -> Any:
-    """The Optuna study that queues ``study``'s runs, on RDB storage with heartbeats and retries of dead runs."""
-    import optuna
-
-    engine_kwargs = {"connect_args": {"timeout": 60}} if storage.startswith("sqlite") else {}
-    with warnings.catch_warnings():  # heartbeats are "experimental" in Optuna since 2.8; the interface is used as documented
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        rdb = optuna.storages.RDBStorage(
-            storage,
-            engine_kwargs=engine_kwargs,
-            heartbeat_interval=heartbeat,
-            grace_period=grace or 5 * heartbeat,
-            # A stale (dead) run goes back in the queue as a copy with the same 'cell'; the retries are
-            # bounded so that a run that kills its worker every time does not loop for ever.
-            heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=5),
-        )
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    return optuna.create_study(study_name=study.name, storage=rdb, direction="maximize", load_if_exists=True)
+def open_queue(study: Study, storage: str, heartbeat: float | None = None, grace: float | None = None) -> RunQueue:
+    """The queue of ``study``'s runs on ``storage`` (its heartbeat and grace stored with it the first time)."""
+    return RunQueue(storage, study.name, heartbeat, grace)
 
 
 def committed_csv(study: Study, cell: Cell) -> Path:
@@ -280,60 +267,17 @@ def select(study: Study, only: Sequence[str] | None) -> list[Cell]:
     return chosen
 
 
-def enqueue(study: Study, optuna_study: Any, only: Sequence[str] | None = None) -> list[str]:
+def enqueue(study: Study, queue: RunQueue, only: Sequence[str] | None = None) -> list[str]:
     """
-    Queue every run (of those ``only`` selects) that is neither finished, nor queued, nor running; return their keys.
+    Queue every run (of those ``only`` selects) that is neither finished nor in the queue; return their keys.
 
-    A run is finished when its trial completed or when the study's results already hold all its epochs:
-    a checkout whose run folders and queue are gone (a new machine) queues only what its CSVs lack.
+    A run is finished when the queue has it complete or when the study's results already hold all its
+    epochs: a checkout whose run folders and queue are gone (a new machine) queues only what its CSVs
+    lack. Runs another study holds (``reuse``) are never queued; a failed run is queued again.
     """
-    from optuna.trial import TrialState
-
-    taken = {
-        trial.user_attrs.get("cell")
-        for trial in optuna_study.get_trials(deepcopy=False)
-        if trial.state in (TrialState.COMPLETE, TrialState.WAITING, TrialState.RUNNING)
-    }
-    added = []
-    for cell in select(study, only):
-        if cell.key not in taken and cell.group not in study.reused and not committed(study, cell):
-            optuna_study.enqueue_trial({}, user_attrs={"cell": cell.key})
-            added.append(cell.key)
-    return added
-
-
-def fail_dead_runs(optuna_study: Any) -> None:
-    """Fail the trials of workers that stopped beating: their runs come back as WAITING copies."""
-    import optuna
-
-    with warnings.catch_warnings():  # "experimental" since Optuna 2.9; used as documented
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        optuna.storages.fail_stale_trials(optuna_study)
-
-
-def order_queue(study: Study, optuna_study: Any) -> list[str] | None:
-    """
-    With no run in progress, give the waiting trials their runs in the study file's order; return that order.
-
-    A dead worker's run comes back as a copy that Optuna queues last (it hands out the oldest waiting
-    trial first), behind the later seeds, though its checkpoint is the furthest along. With no trial
-    running after the dead ones are failed, no worker is taking trials, and the waiting trials' ``cell``
-    attributes can be handed out again in the study's (seed-major) order. With a run in progress the
-    queue is left as it is (None): a worker could be taking one of those trials as they are rewritten.
-    """
-    from optuna.trial import TrialState
-
-    fail_dead_runs(optuna_study)
-    if optuna_study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-        return None
-    waiting = [t for t in optuna_study.get_trials(deepcopy=False, states=(TrialState.WAITING,)) if "cell" in t.user_attrs]
-    waiting.sort(key=lambda trial: trial._trial_id)  # the order Optuna's RDB storage pops them in
-    rank = {cell.key: i for i, cell in enumerate(study.cells())}
-    keys = sorted((trial.user_attrs["cell"] for trial in waiting), key=lambda key: rank.get(key, len(rank)))
-    for trial, key in zip(waiting, keys, strict=True):
-        if trial.user_attrs["cell"] != key:
-            optuna_study._storage.set_trial_user_attr(trial._trial_id, "cell", key)
-    return keys
+    ranks = {cell.key: rank for rank, cell in enumerate(study.cells())}
+    wanted = [cell.key for cell in select(study, only) if cell.group not in study.reused and not committed(study, cell)]
+    return queue.enqueue(wanted, ranks)
 
 
 def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
@@ -348,8 +292,21 @@ def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
     return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
-def run_cell(study: Study, cell: Cell, runs: Path, threads: int = 1) -> float:
-    """Train (or continue, or keep) one run, copy its CSV into the results, return its last-5 success rate."""
+def run_cell(
+    study: Study,
+    cell: Cell,
+    runs: Path,
+    threads: int = 1,
+    should_stop: Callable[[], str | None] | None = None,
+    publish: Callable[[float], bool] | None = None,
+) -> float:
+    """
+    Train (or continue, or keep) one run, copy its CSV into the results, return its last-5 success rate.
+
+    :param should_stop: Polled while the run trains; a reason stops the training (``compare.RunStopped``).
+    :param publish: Called with the success rate once the run has finished, before its CSV is copied into
+        the results; False keeps the results as they are (a worker that no longer holds the run).
+    """
     if cell.group in study.reused:
         raise RuntimeError(f"{cell.key} reuses the runs in {study.reused[cell.group]}; train it in the study that holds them")
     args = SimpleNamespace(
@@ -367,25 +324,33 @@ def run_cell(study: Study, cell: Cell, runs: Path, threads: int = 1) -> float:
         extra_hyperparams=[*study.overrides, *cell.overrides],
     )
     n_timesteps = cell.epochs * study.episodes_per_epoch * compare.episode_steps(cell.task)
-    if committed(study, cell) and not compare.finished(compare.run_dir(args.out, cell.variant, cell.seed), cell.epochs):
+    folder = compare.run_dir(args.out, cell.variant, cell.seed)
+    if committed(study, cell) and not compare.finished(folder, cell.epochs):
         # Queued before its CSV came in from elsewhere (another machine, a pull): the results decide.
-        return float(np.mean(compare.read_epochs(committed_csv(study, cell))["success_rate"][-5:]))
-    resumes_from = resume_epoch(compare.run_dir(args.out, cell.variant, cell.seed))
+        value = float(np.mean(compare.read_epochs(committed_csv(study, cell))["success_rate"][-5:]))
+        if publish is not None:
+            publish(value)
+        return value
+    resumes_from = resume_epoch(folder)
     gflops = matmul_gflops()
     start = time.perf_counter()
-    message = compare.run_one(args, cell.variant, cell.seed, n_timesteps, cell.epochs)  # type: ignore[arg-type]
+    message = compare.run_one(args, cell.variant, cell.seed, n_timesteps, cell.epochs, should_stop)  # type: ignore[arg-type]
     wall = time.perf_counter() - start
+    found = compare.find_epochs(folder)
+    values = compare.read_epochs(found) if found is not None else {}
+    if len(values.get("epoch", [])) < cell.epochs:
+        raise RuntimeError(f"{cell.key}: {len(values.get('epoch', []))} of {cell.epochs} epochs after training; see {folder}")
+    value = float(np.mean(values["success_rate"][-5:]))
+    if publish is not None and not publish(value):
+        return value
     (written,) = compare.export_results(args.out, study.results / cell.group, [cell.variant], [cell.seed])
-    values = compare.read_epochs(written)
-    if len(values["epoch"]) < cell.epochs:
-        raise RuntimeError(f"{cell.key}: {len(values['epoch'])} of {cell.epochs} epochs after training; see {args.out}")
     compute = written.with_suffix(".json")
     if "trained" in message or not compute.is_file():  # a kept run keeps the compute of its training
         # A resumed run's wall time covers the epochs after its checkpoint only: say how many.
         timed = len(values["epoch"]) - resumes_from
         info = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads}
         compute.write_text(json.dumps({**info, "epochs": len(values["epoch"]), "epochs_timed": timed}) + "\n")
-    return float(np.mean(values["success_rate"][-5:]))
+    return value
 
 
 def resume_epoch(folder: Path) -> int:
@@ -396,41 +361,74 @@ def resume_epoch(folder: Path) -> int:
     return int(latest.name.removeprefix("epoch_")) if latest is not None else 0
 
 
-def work(study: Study, storage: str, runs: Path, heartbeat: int = 60, grace: int | None = None, poll: float = 5.0) -> int:
+def work(
+    study: Study,
+    storage: str,
+    runs: Path,
+    heartbeat: float | None = None,
+    grace: float | None = None,
+    poll: float = 5.0,
+    only: Sequence[str] | None = None,
+) -> int:
     """
-    Take runs from the queue until none is queued or running; return how many this worker finished.
+    Take runs (of those ``only`` selects) until none waits or runs; return how many this worker finished.
 
     A worker with nothing to take waits while others run: one of their runs may go stale and come back.
+    While it trains a run it beats; when the run is taken from it, or its beats cannot get through,
+    it stops the training and writes nothing of that run into the results.
     """
-    import optuna
-    from optuna.trial import TrialState
-
-    optuna_study = open_study(study, storage, heartbeat, grace)
+    queue = open_queue(study, storage, heartbeat, grace)
     cells = {cell.key: cell for cell in study.cells()}
+    keys = [cell.key for cell in select(study, only)] if only else None
+    owner = worker_name()
     done = 0
-
-    def objective(trial: optuna.Trial) -> float:
-        key = trial.user_attrs.get("cell")
-        if key is None:  # two workers raced for the last queued run; this trial is nobody's
-            raise optuna.TrialPruned("nothing was queued")
-        if key not in cells:
-            raise RuntimeError(f"the queue holds {key}, which {study.name}'s study file no longer declares")
-        print(f"[{study.name}] {key}: started (trial {trial.number}, pid {os.getpid()})", flush=True)
-        value = run_cell(study, cells[key], runs)
-        print(f"[{study.name}] {key}: finished, last-5 success rate {value:.3f}", flush=True)
-        return value
-
     while True:
-        if not optuna_study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
-            fail_dead_runs(optuna_study)
-            if not optuna_study.get_trials(deepcopy=False, states=(TrialState.WAITING,)):
-                if not optuna_study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
-                    return done
-                time.sleep(poll)
-                continue
-        before = len(optuna_study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
-        optuna_study.optimize(objective, n_trials=1, catch=(RuntimeError,))
-        done += len(optuna_study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))) > before
+        try:
+            queue.reap()
+            claim = queue.claim(owner, keys)
+            idle = claim is None and queue.count("running", keys=keys) > 0
+        except OperationalError as error:  # the database is out of reach: wait for it, holding nothing
+            print(f"[{study.name}] {owner}: the queue is out of reach ({type(error).__name__}); retrying", flush=True)
+            time.sleep(poll)
+            continue
+        if claim is None:
+            if not idle:
+                return done
+            time.sleep(poll)
+            continue
+        if claim.key not in cells:
+            queue.fail(claim, f"the queue holds {claim.key}, which {study.name}'s study file no longer declares")
+            continue
+        print(f"[{study.name}] {claim.key}: started (claim {claim.token}, {owner})", flush=True)
+        done += _train_claimed(study, queue, claim, cells[claim.key], runs)
+
+
+def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs: Path) -> bool:
+    """Train the run ``claim`` holds, beating meanwhile; whether it finished and its results were written."""
+    beats = Heartbeat(queue, claim)
+    published: list[bool] = []
+
+    def publish(value: float) -> bool:
+        # Complete only while the claim is this worker's: then, and only then, its results are written.
+        published.append(beats.lost() is None and queue.complete(claim, value))
+        return published[-1]
+
+    try:
+        value = run_cell(study, cell, runs, should_stop=beats.lost, publish=publish)
+    except compare.RunStopped as stopped:
+        print(f"[{study.name}] {claim.key}: stopped, {stopped}; nothing of it is written to the results", flush=True)
+        return False
+    except RuntimeError as error:
+        queue.fail(claim, str(error))
+        print(f"[{study.name}] {claim.key}: failed: {error}", flush=True)
+        return False
+    finally:
+        beats.stop()
+    if published and published[-1]:
+        print(f"[{study.name}] {claim.key}: finished, last-5 success rate {value:.3f}", flush=True)
+        return True
+    print(f"[{study.name}] {claim.key}: trained, but the run was no longer this worker's: results not written", flush=True)
+    return False
 
 
 # ---------------------------------------------------------------------------------------------- statistics
@@ -827,19 +825,18 @@ def update_docs(study: Study, text: str, docs: Path) -> None:
 
 
 def status(study: Study, storage: str, runs: Path | None = None) -> str:
-    """One line per run: its queue state, and for a run with a folder under ``runs``, its epochs done."""
-    optuna_study = open_study(study, storage)
-    trials = optuna_study.get_trials(deepcopy=False)
-    state = {}
-    for trial in trials:  # the latest trial of a run decides its state (retries come after their failures)
-        if "cell" in trial.user_attrs:
-            state[trial.user_attrs["cell"]] = trial.state
+    """One line per run: its queue state (and who holds it), and for a run with a folder under ``runs``, its epochs done."""
+    rows = open_queue(study, storage).rows()
     lines = []
     complete = 0
     for cell in study.cells():
-        name = state[cell.key].name.lower() if cell.key in state else "not queued"
-        if name != "complete" and committed(study, cell):
-            name = f"complete (its CSV is in the results, {cell.epochs} epochs)"
+        row = rows.get(cell.key)
+        name = row["state"] if row is not None else "not queued"
+        if name == "running" and row is not None:
+            name += f" ({row['owner']}, claim {row['claim']})"
+        if not name.startswith("complete") and committed(study, cell):
+            where = "in the results" if cell.group not in study.reused else f"in {study.reused[cell.group]}"
+            name = f"complete (its CSV is {where}, {cell.epochs} epochs)"
         complete += name.startswith("complete")
         if runs is not None and not name.startswith("complete"):
             found = compare.find_epochs(compare.run_dir(runs / study.name / cell.group, cell.variant, cell.seed))
@@ -881,15 +878,23 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--runs", type=Path, default=Path("runs/studies"), help="folder of the run folders and checkpoints")
     parser.add_argument("--storage", default=None, help="SQLAlchemy URL of the queue (default: sqlite in --runs)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="run: workers started here")
-    parser.add_argument("--heartbeat", type=int, default=60, help="seconds between a worker's heartbeats")
-    parser.add_argument("--grace", type=int, default=None, help="seconds without a heartbeat before a run is retried")
+    parser.add_argument(
+        "--heartbeat", type=float, default=None, help="seconds between a worker's beats (stored with the study; default 60)"
+    )
+    parser.add_argument(
+        "--grace",
+        type=float,
+        default=None,
+        help="seconds without a beat before a run goes to another worker (stored with the study; default 5 heartbeats)",
+    )
     parser.add_argument("--docs", type=Path, default=None, help="report: also rewrite the study's block in this file")
     parser.add_argument(
         "--only",
         nargs="+",
         metavar="PATTERN",
         default=None,
-        help="run: queue only the runs whose key (<group>/<variant>/seed_<s>) matches a pattern, e.g. '*/seed_2'",
+        help="run: queue and train only the runs whose key (<group>/<variant>/seed_<s>) matches a pattern, e.g. "
+        "'*/seed_2'; work: take only those",
     )
     args = parser.parse_args(argv)
     try:
@@ -913,17 +918,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.command == "status":
         print(status(study, storage, args.runs))
         return
+    try:
+        queue = open_queue(study, storage, args.heartbeat, args.grace)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
     if args.command == "work":
-        finished = work(study, storage, args.runs, args.heartbeat, args.grace)
-        print(f"[{study.name}] worker {os.getpid()}: {finished} runs finished")
+        finished = work(study, storage, args.runs, only=args.only)
+        print(f"[{study.name}] worker {worker_name()}: {finished} runs finished")
         return
-    optuna_study = open_study(study, storage, args.heartbeat, args.grace)
-    added = enqueue(study, optuna_study, args.only)
-    ordered = order_queue(study, optuna_study)
-    order = "in the study's order" if ordered is not None else "order kept: a run is in progress"
-    print(f"[{study.name}] queued {len(added)} runs on {storage} ({order}); starting {args.workers} workers")
+    added = enqueue(study, queue, args.only)
+    print(
+        f"[{study.name}] queued {len(added)} runs on {storage} (beats every {queue.heartbeat:g} s, grace {queue.grace:g} s); "
+        f"starting {args.workers} workers"
+    )
     worker = [sys.executable, "-m", "sb3_conther.study", "work", str(args.study), "--runs", str(args.runs)]
-    worker += ["--storage", storage, "--heartbeat", str(args.heartbeat)] + (["--grace", str(args.grace)] if args.grace else [])
+    worker += ["--storage", storage]
+    worker += ["--only", *args.only] if args.only else []
     processes = [subprocess.Popen(worker) for _ in range(max(1, args.workers))]
     codes = [process.wait() for process in processes]
     print(report(study))

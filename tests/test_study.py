@@ -52,14 +52,10 @@ def cli(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:
     return result
 
 
-def trial_states(spec: Path, storage: str) -> dict[str, list[str]]:
-    """Per run, the states of every trial that carried it, oldest first."""
-    states: dict[str, list[str]] = {}
-    optuna_study = study.open_study(study.Study.load(spec), storage)
-    for trial in sorted(optuna_study.get_trials(deepcopy=False), key=lambda t: t.number):
-        if "cell" in trial.user_attrs:
-            states.setdefault(trial.user_attrs["cell"], []).append(trial.state.name)
-    return states
+def queue_rows(spec: Path, storage: str) -> dict[str, tuple[str, int]]:
+    """Per run in the queue: its state and how many times a worker claimed it."""
+    rows = study.open_queue(study.Study.load(spec), storage).rows()
+    return {key: (row["state"], row["attempts"]) for key, row in rows.items()}
 
 
 def test_study_file_mistakes_say_what_to_change(tmp_path: Path) -> None:
@@ -158,8 +154,8 @@ def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
         (config,) = (runs / "grid" / "UR3Reach-v0" / variant / "seed_0").glob("*/*/UR3Reach-v0/config.yml")
         settings = dict(yaml.load(config.read_text(), Loader=yaml.UnsafeLoader))
         assert settings["gamma"] == 0.9 and settings["batch_size"] == 32, settings  # group, then study overrides
-    states = trial_states(spec, f"sqlite:///{(runs / 'grid' / 'study.db').resolve()}")
-    assert states == {"UR3Reach-v0/conther_v1/seed_0": ["COMPLETE"], "UR3Reach-v0/sb3_td3_her/seed_0": ["COMPLETE"]}
+    states = queue_rows(spec, f"sqlite:///{(runs / 'grid' / 'study.db').resolve()}")
+    assert states == {"UR3Reach-v0/conther_v1/seed_0": ("complete", 1), "UR3Reach-v0/sb3_td3_her/seed_0": ("complete", 1)}
     # The table is the CSVs': recompute the paper's metric by hand.
     summary = (tmp_path / "results" / "summary.md").read_text()
     for variant, label in (("conther_v1", "CONTHER-v1"), ("sb3_td3_her", "SB3 TD3+HER (MultiInputPolicy)")):
@@ -188,12 +184,12 @@ def test_committed_csvs_decide_what_is_queued_and_only_selects_runs(tmp_path: Pa
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(header + "\n".join(rows) + "\n")
     assert study.committed(loaded, loaded.cells()[0]) and not study.committed(loaded, loaded.cells()[1])
-    optuna_study = study.open_study(loaded, study.default_storage(loaded, tmp_path / "runs"))
+    queue = study.open_queue(loaded, study.default_storage(loaded, tmp_path / "runs"))
     # --only: the seed-2 runs, then every run of td3_her; a run already queued is not queued twice.
-    assert study.enqueue(loaded, optuna_study, ["*/seed_2"]) == ["UR3Reach-v0/conther_v1/seed_2", "UR3Reach-v0/td3_her/seed_2"]
+    assert study.enqueue(loaded, queue, ["*/seed_2"]) == ["UR3Reach-v0/conther_v1/seed_2", "UR3Reach-v0/td3_her/seed_2"]
     # A whole committed CSV is a finished run; the partial one (2 of 3 epochs) is queued again.
-    assert study.enqueue(loaded, optuna_study, ["*/td3_her/*"]) == ["UR3Reach-v0/td3_her/seed_0", "UR3Reach-v0/td3_her/seed_1"]
-    assert study.enqueue(loaded, optuna_study) == ["UR3Reach-v0/conther_v1/seed_1"]
+    assert study.enqueue(loaded, queue, ["*/td3_her/*"]) == ["UR3Reach-v0/td3_her/seed_0", "UR3Reach-v0/td3_her/seed_1"]
+    assert study.enqueue(loaded, queue) == ["UR3Reach-v0/conther_v1/seed_1"]
     lines = study.status(loaded, study.default_storage(loaded, tmp_path / "runs")).splitlines()
     assert lines[0].startswith("UR3Reach-v0/conther_v1/seed_0: complete") and lines[1] == "UR3Reach-v0/td3_her/seed_0: waiting"
     assert lines[-1] == "1 of 6 runs finished"
@@ -209,33 +205,26 @@ def test_committed_csvs_decide_what_is_queued_and_only_selects_runs(tmp_path: Pa
 
 
 def test_a_dead_workers_run_goes_back_to_its_place_in_the_queue(tmp_path: Path) -> None:
-    from optuna.trial import TrialState
-
     spec = write_study(tmp_path, "order", [{"task": "UR3Reach-v0", "variants": ["conther_v1", "td3_her"], "seeds": [0, 1]}], 2)
     loaded = study.Study.load(spec)
-    storage = study.default_storage(loaded, tmp_path / "runs")
-    optuna_study = study.open_study(loaded, storage, heartbeat=1, grace=1)
-    keys = study.enqueue(loaded, optuna_study)
+    queue = study.open_queue(loaded, study.default_storage(loaded, tmp_path / "runs"), heartbeat=1, grace=2)
+    keys = study.enqueue(loaded, queue)
     assert keys == [f"UR3Reach-v0/{v}/seed_{s}" for s in (0, 1) for v in ("conther_v1", "td3_her")]
-
-    def waiting() -> list[str]:
-        trials = optuna_study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
-        return [t.user_attrs["cell"] for t in sorted(trials, key=lambda t: t._trial_id)]
-
     # A worker takes the first run, beats once, and dies.
-    with pytest.warns(UserWarning, match="Heartbeat"):  # Optuna's: ask() stands in for the worker's optimize()
-        trial = optuna_study.ask()
-    assert trial.user_attrs["cell"] == keys[0]
-    optuna_study._storage.record_heartbeat(trial._trial_id)
+    dead = queue.claim("dead:1")
+    assert dead is not None and dead.key == keys[0] and queue.beat(dead)
+    assert queue.reap() == 0  # beating: not stale
     time.sleep(2.5)  # past the grace period
-    assert study.order_queue(loaded, optuna_study) == keys
-    assert trial_states(spec, storage)[keys[0]] == ["FAIL", "WAITING"]  # its retry copy...
-    assert waiting() == keys  # ...is handed out first again, not after seed 1
-    with pytest.warns(UserWarning, match="Heartbeat"):
-        assert optuna_study.ask().user_attrs["cell"] == keys[0]
-    # With a run in progress (a live worker could be taking trials), the queue is left as it is.
-    assert study.order_queue(loaded, optuna_study) is None
-    assert waiting() == keys[1:]
+    assert queue.reap() == 1
+    assert queue_rows(spec, queue.engine.url.render_as_string())[keys[0]] == ("waiting", 1)
+    # The next worker gets it first, before seed 1: claims follow the study's order.
+    again = queue.claim("alive:2")
+    assert again is not None and again.key == keys[0] and again.token == dead.token + 1
+    # The dead worker's claim is gone: its beats and its completion match nothing.
+    assert not queue.beat(dead) and not queue.complete(dead, 0.5)
+    assert queue.beat(again) and queue.complete(again, 0.5)
+    assert [queue.claim("alive:2").key for _ in range(3)] == keys[1:]  # type: ignore[union-attr]
+    assert queue.claim("alive:2") is None
 
 
 def _processes_mentioning(text: str) -> list[int]:
@@ -257,7 +246,7 @@ def test_a_dead_workers_run_is_resumed_by_another_once(tmp_path: Path) -> None:
     runs = tmp_path / "runs"
     loaded = study.Study.load(spec)
     storage = study.default_storage(loaded, runs)
-    assert study.enqueue(loaded, study.open_study(loaded, storage)) == ["UR3Reach-v0/conther_v1/seed_5"]
+    assert study.enqueue(loaded, study.open_queue(loaded, storage, heartbeat=1, grace=4)) == ["UR3Reach-v0/conther_v1/seed_5"]
     worker = [sys.executable, "-m", "sb3_conther.study", "work", str(spec), "--runs", str(runs), "--storage", storage]
     worker += ["--heartbeat", "1", "--grace", "4"]
     first = subprocess.Popen(worker, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -273,8 +262,9 @@ def test_a_dead_workers_run_is_resumed_by_another_once(tmp_path: Path) -> None:
     while _processes_mentioning(str(run)):
         assert time.monotonic() < deadline, "the training process outlived its worker"
         time.sleep(0.2)
-    # status tells the dead run's checkpointed epochs (its trial is still 'running' until found stale).
-    assert re.search(r"UR3Reach-v0/conther_v1/seed_5: running, [1-3] of 3 epochs", study.status(loaded, storage, runs))
+    # status tells the dead run's holder and checkpointed epochs (it is still 'running' until found stale).
+    line = r"UR3Reach-v0/conther_v1/seed_5: running \([^)]+:\d+, claim 1\), [1-3] of 3 epochs"
+    assert re.search(line, study.status(loaded, storage, runs))
     second = subprocess.run(worker, env=ENV, capture_output=True, text=True, timeout=900)
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
     assert "1 runs finished" in second.stdout
@@ -289,8 +279,8 @@ def test_a_dead_workers_run_is_resumed_by_another_once(tmp_path: Path) -> None:
     compute = json.loads((tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_5.json").read_text())
     assert compute["epochs"] == 3 and compute["epochs_timed"] == 3 - (int(resumed[0]) if resumed else 0)
     assert [row["episodes"] for row in rows] == ["2", "4", "6"]
-    # One stale trial, failed by the second worker, and its one retry, complete: nothing lost, nothing twice.
-    assert trial_states(spec, storage) == {"UR3Reach-v0/conther_v1/seed_5": ["FAIL", "COMPLETE"]}
+    # Claimed twice (the dead worker, then the second), complete once: nothing lost, nothing twice.
+    assert queue_rows(spec, storage) == {"UR3Reach-v0/conther_v1/seed_5": ("complete", 2)}
 
 
 def test_committed_results_match_the_published_tables() -> None:
@@ -441,8 +431,7 @@ def test_a_factorial_study_reports_cells_main_effects_interactions_and_contrasts
     assert effects["- a x b"].startswith("+0.0 [") and "excludes" not in effects["- a x b"]
     assert effects["- a1-b1-c1 minus a0-b0-c0"].startswith("+60.0 [")
     # The reused run is finished, so nothing queues it; the others are queued.
-    optuna_study = study.open_study(loaded, f"sqlite:///{tmp_path / 'q.db'}")
-    added = study.enqueue(loaded, optuna_study)
+    added = study.enqueue(loaded, study.open_queue(loaded, f"sqlite:///{tmp_path / 'q.db'}"))
     assert not any(key.startswith("a0-b0-c0/") for key in added)
     with pytest.raises(RuntimeError, match="reuses the runs in"):
         study.run_cell(loaded, next(c for c in loaded.cells() if c.group == "a0-b0-c0"), tmp_path / "runs")

@@ -1,0 +1,316 @@
+"""
+The queue of a study's runs: one row per run in a SQL database, claimed and kept alive by atomic updates.
+
+Any SQLAlchemy URL works: ``sqlite:///runs/studies/<study>/study.db`` on one machine, or
+``postgresql://user@host/db`` (the ``cluster`` extra brings the psycopg driver) for several. Every
+rule that keeps a run from being lost or trained twice is one statement that the database applies
+atomically, never a read followed by a write:
+
+- **Enqueue.** A run's row is inserted under its primary key (study, run key) or not at all: two
+  ``run`` commands started together queue each run once, and a row's key is never rewritten.
+- **Claim.** A worker takes the first waiting run in the study's order by moving its row from
+  ``waiting`` to ``running`` while its claim counter still has the value it read; the new value is
+  the worker's token. Of two workers that read the same row, one update matches and the other
+  takes the next row. At most one live claim per run follows.
+- **Beat.** A worker's beat updates its row only while the token is still its own. A beat that
+  matches nothing means the run was taken from it; a worker that cannot beat for ``grace -
+  heartbeat`` seconds (a database outage, a network partition) gives the run up as well: either
+  way it stops the training process, before anyone else may have claimed the run.
+- **Reap.** A running row whose last beat is older than the grace period goes back to ``waiting``
+  (or to ``failed`` after ``max_attempts`` claims), in its place in the study's order.
+- **Complete.** Only the token holder's update marks a run complete, and only after that update
+  matches does the worker copy the run's results: they are written once, by the worker that held
+  the run.
+
+Times are the database server's clock, so that machines whose clocks differ agree on what is stale.
+The heartbeat and grace settings are stored with the study when it is first opened and read by every
+worker; opening it with other values is refused.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.exc import IntegrityError, OperationalError, ProgrammingError
+
+METADATA = sa.MetaData()
+STUDIES = sa.Table(
+    "sb3_conther_studies",
+    METADATA,
+    sa.Column("name", sa.String(200), primary_key=True),
+    sa.Column("heartbeat", sa.Float, nullable=False),
+    sa.Column("grace", sa.Float, nullable=False),
+    sa.Column("max_attempts", sa.Integer, nullable=False),
+)
+RUNS = sa.Table(
+    "sb3_conther_runs",
+    METADATA,
+    sa.Column("study", sa.String(200), primary_key=True),
+    sa.Column("key", sa.String(500), primary_key=True),
+    sa.Column("rank", sa.Integer, nullable=False),
+    #: waiting, running, complete or failed
+    sa.Column("state", sa.String(16), nullable=False),
+    #: Incremented by every claim: the value after a claim is its holder's token.
+    sa.Column("claim", sa.Integer, nullable=False),
+    sa.Column("attempts", sa.Integer, nullable=False),
+    sa.Column("owner", sa.String(200)),
+    sa.Column("beat_at", sa.Float),
+    sa.Column("value", sa.Float),
+    sa.Column("note", sa.Text),
+)
+STATES = ("waiting", "running", "complete", "failed")
+DEFAULT_HEARTBEAT, DEFAULT_GRACE_BEATS, DEFAULT_MAX_ATTEMPTS = 60.0, 5, 6
+
+
+def worker_name() -> str:
+    """``host:pid``: who holds a run, as ``status`` shows it."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+@dataclass(frozen=True)
+class Claim:
+    """A run held by this worker: its key and the token its beats and completion must match."""
+
+    key: str
+    token: int
+
+
+class RunQueue:
+    """
+    One study's runs on a SQL database (see the module docstring for the rules).
+
+    :param url: SQLAlchemy URL of the database.
+    :param study: The study's name (several studies can share a database).
+    :param heartbeat: Seconds between a worker's beats; None: the stored value (60 for a new study).
+    :param grace: Seconds without a beat after which a run is given to another worker; None: the stored
+        value (5 heartbeats for a new study). At least two heartbeats.
+    :param max_attempts: Claims of one run before it is failed instead of queued again (a run that
+        kills its worker every time does not loop for ever); None: the stored value.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        study: str,
+        heartbeat: float | None = None,
+        grace: float | None = None,
+        max_attempts: int | None = None,
+    ) -> None:
+        # sqlite: wait for the other writers' locks; PostgreSQL: give up a connection attempt after 10 s.
+        connect_args: dict[str, Any] = {"timeout": 60} if url.startswith("sqlite") else {}
+        if url.startswith("postgresql"):
+            connect_args = {"connect_timeout": 10}
+        try:
+            self.engine = sa.create_engine(url, connect_args=connect_args, pool_pre_ping=True)
+        except ModuleNotFoundError as error:
+            raise ModuleNotFoundError(
+                f"{error}: the database driver for {url.split(':', 1)[0]}:// is not installed; for PostgreSQL, "
+                "pip install 'sb3-conther[cluster]' (psycopg 3, which SQLAlchemy picks for postgresql://)"
+            ) from error
+        self.study = study
+        self._create_tables()
+        self.heartbeat, self.grace, self.max_attempts = self._settings(heartbeat, grace, max_attempts)
+
+    # ------------------------------------------------------------------ set-up
+
+    def _create_tables(self) -> None:
+        for attempt in range(5):  # two processes creating the tables at once: one of them loses and retries
+            try:
+                METADATA.create_all(self.engine, checkfirst=True)
+                return
+            except (IntegrityError, ProgrammingError, OperationalError):
+                if attempt == 4:
+                    raise
+                time.sleep(0.2 * (attempt + 1))
+
+    def _settings(self, heartbeat: float | None, grace: float | None, max_attempts: int | None) -> tuple[float, float, int]:
+        beat = DEFAULT_HEARTBEAT if heartbeat is None else float(heartbeat)
+        wanted = {
+            "heartbeat": beat,
+            "grace": DEFAULT_GRACE_BEATS * beat if grace is None else float(grace),
+            "max_attempts": DEFAULT_MAX_ATTEMPTS if max_attempts is None else int(max_attempts),
+        }
+        if wanted["grace"] < 2 * wanted["heartbeat"]:
+            raise ValueError(
+                f"grace ({wanted['grace']:g} s) must be at least two heartbeats ({wanted['heartbeat']:g} s each): a "
+                "worker gives its run up after grace - heartbeat seconds without a beat; raise --grace"
+            )
+        self._insert_once(STUDIES, {"name": self.study, **wanted})
+        with self.engine.connect() as connection:
+            stored = connection.execute(sa.select(STUDIES).where(STUDIES.c.name == self.study)).mappings().one()
+        given = {"heartbeat": heartbeat, "grace": grace, "max_attempts": max_attempts}
+        differ = [
+            f"{name} {stored[name]:g} (given {value:g})"
+            for name, value in given.items()
+            if value is not None and float(value) != stored[name]
+        ]
+        if differ:
+            raise ValueError(
+                f"study {self.study} on this storage was started with other settings: {', '.join(differ)}. Every worker "
+                "must beat and wait alike; leave --heartbeat and --grace out to use the stored ones."
+            )
+        return float(stored["heartbeat"]), float(stored["grace"]), int(stored["max_attempts"])
+
+    def _insert_once(self, table: sa.Table, row: dict[str, Any]) -> bool:
+        """Insert ``row`` unless its primary key is there; whether it was inserted. One atomic statement."""
+        dialect = self.engine.dialect.name
+        if dialect in ("postgresql", "sqlite"):
+            insert = postgresql.insert(table) if dialect == "postgresql" else sqlite.insert(table)
+            with self.engine.begin() as connection:
+                return connection.execute(insert.values(**row).on_conflict_do_nothing()).rowcount == 1
+        try:  # any other database: the primary key refuses the second insert
+            with self.engine.begin() as connection:
+                connection.execute(table.insert().values(**row))
+            return True
+        except IntegrityError:
+            return False
+
+    def _now(self) -> Any:
+        """The database server's clock, in seconds since the epoch (an SQL expression)."""
+        dialect = self.engine.dialect.name
+        if dialect == "postgresql":
+            return sa.literal_column("extract(epoch from clock_timestamp())", sa.Float)
+        if dialect == "sqlite":
+            return sa.literal_column("((julianday('now') - 2440587.5) * 86400.0)", sa.Float)
+        return sa.literal(time.time(), sa.Float)
+
+    def _this_study(self) -> Any:
+        return RUNS.c.study == self.study
+
+    # ------------------------------------------------------------------ the queue
+
+    def enqueue(self, keys: Sequence[str], ranks: dict[str, int]) -> list[str]:
+        """
+        Queue each run of ``keys`` that has no row yet, and queue again those that failed; return them.
+
+        :param keys: Run keys, in the study's order.
+        :param ranks: Each run's place in the study's order (claims go by it).
+        """
+        added = []
+        for key in keys:
+            row = {"study": self.study, "key": key, "rank": ranks[key], "state": "waiting", "claim": 0, "attempts": 0}
+            if self._insert_once(RUNS, row):
+                added.append(key)
+                continue
+            with self.engine.begin() as connection:  # a failed run is queued again, atomically
+                again = sa.update(RUNS).where(self._this_study(), RUNS.c.key == key, RUNS.c.state == "failed")
+                if connection.execute(again.values(state="waiting", attempts=0, owner=None, note=None)).rowcount:
+                    added.append(key)
+        return added
+
+    def claim(self, owner: str, keys: Sequence[str] | None = None) -> Claim | None:
+        """
+        Take the first waiting run in the study's order (of ``keys``, if given); None when none waits.
+
+        :param owner: Who takes it (``host:pid``).
+        :param keys: Only these runs (a worker's ``--only``).
+        """
+        while True:
+            query = sa.select(RUNS.c.key, RUNS.c.claim).where(self._this_study(), RUNS.c.state == "waiting")
+            if keys is not None:
+                query = query.where(RUNS.c.key.in_(list(keys)))
+            with self.engine.connect() as connection:
+                row = connection.execute(query.order_by(RUNS.c.rank, RUNS.c.key).limit(1)).first()
+            if row is None:
+                return None
+            take = sa.update(RUNS).where(
+                self._this_study(), RUNS.c.key == row.key, RUNS.c.state == "waiting", RUNS.c.claim == row.claim
+            )
+            values = dict(
+                state="running", claim=row.claim + 1, attempts=RUNS.c.attempts + 1, owner=owner, beat_at=self._now(), note=None
+            )
+            with self.engine.begin() as connection:
+                if connection.execute(take.values(**values)).rowcount == 1:
+                    return Claim(row.key, row.claim + 1)
+            # another worker took it between the read and the update: try the next one
+
+    def _held(self, claim: Claim) -> Any:
+        return sa.update(RUNS).where(
+            self._this_study(), RUNS.c.key == claim.key, RUNS.c.claim == claim.token, RUNS.c.state == "running"
+        )
+
+    def beat(self, claim: Claim) -> bool:
+        """Record that the holder of ``claim`` is alive; False when the run is no longer its own."""
+        with self.engine.begin() as connection:
+            return connection.execute(self._held(claim).values(beat_at=self._now())).rowcount == 1
+
+    def complete(self, claim: Claim, value: float) -> bool:
+        """Mark the run complete if ``claim`` still holds it; whether it did (only then may its results be written)."""
+        with self.engine.begin() as connection:
+            return connection.execute(self._held(claim).values(state="complete", value=value, owner=None)).rowcount == 1
+
+    def fail(self, claim: Claim, note: str) -> bool:
+        """Mark the run failed (not queued again until ``enqueue``) if ``claim`` still holds it."""
+        with self.engine.begin() as connection:
+            return connection.execute(self._held(claim).values(state="failed", note=note[-2000:], owner=None)).rowcount == 1
+
+    def reap(self) -> int:
+        """Queue again (or fail, past ``max_attempts``) every run whose holder stopped beating; how many."""
+        stale = sa.update(RUNS).where(self._this_study(), RUNS.c.state == "running", RUNS.c.beat_at < self._now() - self.grace)
+        state = sa.case((RUNS.c.attempts >= self.max_attempts, "failed"), else_="waiting")
+        note = sa.literal("its worker stopped beating: ") + sa.func.coalesce(RUNS.c.owner, "")
+        with self.engine.begin() as connection:
+            return int(connection.execute(stale.values(state=state, owner=None, note=note)).rowcount)
+
+    def rows(self) -> dict[str, dict[str, Any]]:
+        """Every run's row, by key."""
+        with self.engine.connect() as connection:
+            rows = connection.execute(sa.select(RUNS).where(self._this_study())).mappings().all()
+        return {row["key"]: dict(row) for row in rows}
+
+    def count(self, *states: str, keys: Sequence[str] | None = None) -> int:
+        """How many runs (of ``keys``, if given) are in one of ``states``."""
+        query = sa.select(sa.func.count()).select_from(RUNS).where(self._this_study(), RUNS.c.state.in_(states))
+        if keys is not None:
+            query = query.where(RUNS.c.key.in_(list(keys)))
+        with self.engine.connect() as connection:
+            return int(connection.execute(query).scalar_one())
+
+
+class Heartbeat:
+    """
+    Beats for a claim in a thread; ``lost()`` says, at any time, whether the holder must give the run up.
+
+    Lost: a beat matched nothing (the run was reaped, and may be claimed elsewhere), or no beat has
+    got through for ``grace - heartbeat`` seconds, so that the training stops before the others may
+    reap the run. The deadline is checked by whoever calls ``lost()``, so a beat that hangs on an
+    unreachable database does not delay it.
+    """
+
+    def __init__(self, queue: RunQueue, claim: Claim) -> None:
+        self.queue, self.claim = queue, claim
+        self.last_ok = time.monotonic()
+        self._taken: str | None = None
+        self._done = threading.Event()
+        threading.Thread(target=self._loop, name=f"beat {claim.key}", daemon=True).start()
+
+    def _loop(self) -> None:
+        while not self._done.wait(self.queue.heartbeat):
+            try:
+                beaten = self.queue.beat(self.claim)
+            except Exception:  # the database cannot be reached: lost() tells when it has been too long
+                continue
+            if not beaten:
+                self._taken = "its claim was taken (reaped after a gap in its beats)"
+                return
+            self.last_ok = time.monotonic()
+
+    def lost(self) -> str | None:
+        """Why the run must be given up, or None while it is still this worker's."""
+        if self._taken is not None:
+            return self._taken
+        silent = time.monotonic() - self.last_ok
+        if silent >= self.queue.grace - self.queue.heartbeat:
+            return f"no beat got through to the database for {silent:.0f} s"
+        return None
+
+    def stop(self) -> None:
+        self._done.set()
