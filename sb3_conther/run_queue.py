@@ -164,8 +164,10 @@ class RunQueue:
         dialect = self.engine.dialect.name
         if dialect in ("postgresql", "sqlite"):
             insert = postgresql.insert(table) if dialect == "postgresql" else sqlite.insert(table)
+            # RETURNING tells whether a row went in (psycopg reports no rowcount for ON CONFLICT DO NOTHING).
+            statement = insert.values(**row).on_conflict_do_nothing().returning(*table.primary_key.columns)
             with self.engine.begin() as connection:
-                return connection.execute(insert.values(**row).on_conflict_do_nothing()).rowcount == 1
+                return connection.execute(statement).first() is not None
         try:  # any other database: the primary key refuses the second insert
             with self.engine.begin() as connection:
                 connection.execute(table.insert().values(**row))

@@ -410,8 +410,15 @@ def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs
 
     def publish(value: float) -> bool:
         # Complete only while the claim is this worker's: then, and only then, its results are written.
-        published.append(beats.lost() is None and queue.complete(claim, value))
-        return published[-1]
+        # A database out of reach is tried again until the claim would be lost.
+        while beats.lost() is None:
+            try:
+                published.append(queue.complete(claim, value))
+                return published[-1]
+            except OperationalError:
+                time.sleep(queue.heartbeat)
+        published.append(False)
+        return False
 
     try:
         value = run_cell(study, cell, runs, should_stop=beats.lost, publish=publish)

@@ -1,0 +1,229 @@
+"""Studies across machines: the queue on a real PostgreSQL server, workers in separate processes."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from sb3_conther import study
+from tests.postgres import CuttableProxy, postgres_server, server_binaries
+from tests.test_study import ENV, queue_rows, write_study
+
+pytestmark = pytest.mark.skipif(
+    server_binaries() is None, reason="no PostgreSQL server binaries here (Debian: apt-get install postgresql)"
+)
+
+
+@pytest.fixture(scope="module")
+def postgres() -> Iterator[str]:
+    pytest.importorskip("psycopg", reason="the cluster extra (pip install 'sb3-conther[cluster]') is not installed")
+    with postgres_server() as url:
+        yield url
+
+
+def worker(spec: Path, runs: Path, storage: str, **kwargs: object) -> subprocess.Popen:
+    command = [sys.executable, "-m", "sb3_conther.study", "work", str(spec), "--runs", str(runs), "--storage", storage]
+    return subprocess.Popen(command, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kwargs)  # type: ignore[call-overload]
+
+
+def children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (from /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                status = (entry / "status").read_text()
+            except OSError:
+                continue
+            if re.search(rf"^PPid:\s+{pid}$", status, re.MULTILINE):
+                found.append(int(entry.name))
+    return found
+
+
+def wait_for(condition: object, what: str, timeout: float = 600) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():  # type: ignore[operator]
+        assert time.monotonic() < deadline, f"{what}: not within {timeout:.0f} s"
+        time.sleep(0.1)
+
+
+def zoo_runs(run: Path) -> list[Path]:
+    """The rl_zoo3 run folders of a study run: one per training process started for it."""
+    return sorted(run.glob("*/UR3Reach-v0_*"))
+
+
+def test_two_run_commands_started_together_train_every_run_exactly_once(tmp_path: Path, postgres: str) -> None:
+    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1", "sb3_td3_her"], "seeds": [0, 1]}]
+    spec = write_study(tmp_path, "pg_grid", groups, 2)
+    runs = tmp_path / "runs"
+    command = [sys.executable, "-m", "sb3_conther.study", "run", str(spec), "--runs", str(runs), "--storage", postgres]
+    command += ["--workers", "1", "--heartbeat", "2"]
+    both = [subprocess.Popen(command, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for _ in (0, 1)]
+    outputs = [process.communicate(timeout=900)[0] for process in both]
+    assert [process.returncode for process in both] == [0, 0], "\n".join(out[-3000:] for out in outputs)
+    queued = [int(re.search(r"queued (\d+) runs", out).group(1)) for out in outputs]  # type: ignore[union-attr]
+    assert sum(queued) == 4, outputs  # each run queued by one of the two
+    keys = [f"UR3Reach-v0/{v}/seed_{s}" for s in (0, 1) for v in ("conther_v1", "sb3_td3_her")]
+    # Every run claimed once and complete: two workers, nothing twice, nothing lost.
+    assert queue_rows(spec, postgres) == {key: ("complete", 1) for key in keys}
+    finished = [int(n) for out in outputs for n in re.findall(r"worker \S+: (\d+) runs finished", out)]
+    assert sum(finished) == 4 and len(finished) == 2
+    for key in keys:
+        group, variant, seed = key.split("/")
+        assert len(zoo_runs(runs / "pg_grid" / group / variant / seed)) == 1, key  # one training process
+        rows = list(csv.DictReader(open(tmp_path / "results" / group / variant / f"{seed}.csv")))
+        assert [row["epoch"] for row in rows] == ["1", "2"]
+
+
+def test_a_killed_workers_run_is_finished_by_the_other_from_its_checkpoint_once(tmp_path: Path, postgres: str) -> None:
+    spec = write_study(tmp_path, "pg_kill", [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [3]}], 3)
+    runs = tmp_path / "runs"
+    loaded = study.Study.load(spec)
+    assert study.enqueue(loaded, study.open_queue(loaded, postgres, heartbeat=1, grace=4)) == ["UR3Reach-v0/conther_v1/seed_3"]
+    run = runs / "pg_kill" / "UR3Reach-v0" / "conther_v1" / "seed_3"
+    first = worker(spec, runs, postgres)
+    wait_for(lambda: (run / "checkpoints" / "epoch_0001").is_dir() or first.poll() is not None, "a first checkpoint")
+    assert first.poll() is None, "the first worker ended before it was killed"
+    second = worker(spec, runs, postgres)  # nothing waits: it watches the running run
+    training = children(first.pid)
+    assert training, "no training process under the first worker"
+    os.kill(first.pid, signal.SIGKILL)
+    first.wait()
+    wait_for(lambda: not any(Path(f"/proc/{pid}").exists() for pid in training), "the orphaned training process to exit", 30)
+    out = second.communicate(timeout=900)[0]
+    assert second.returncode == 0, out[-3000:]
+    assert "1 runs finished" in out
+    log = (run / "train.log").read_text()
+    resumed = re.findall(r"sb3_conther: resuming from the end of epoch (\d+)", log)
+    assert len(resumed) <= 1 and set(resumed) <= {"1", "2"}, log[-3000:]  # from the checkpoint, once
+    assert len(zoo_runs(run)) == 2  # the killed process and the second worker's, no third
+    assert queue_rows(spec, postgres) == {"UR3Reach-v0/conther_v1/seed_3": ("complete", 2)}
+    rows = list(csv.DictReader(open(tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_3.csv")))
+    assert [row["epoch"] for row in rows] == ["1", "2", "3"] and [row["episodes"] for row in rows] == ["2", "4", "6"]
+
+
+ENQUEUE = """
+import json, sys, time
+from sb3_conther import study
+loaded = study.Study.load(sys.argv[1])
+queue = study.open_queue(loaded, sys.argv[2])
+while time.time() < float(sys.argv[3]):
+    pass
+print(json.dumps(study.enqueue(loaded, queue)))
+"""
+
+
+def test_two_enqueues_at_once_queue_each_run_once(tmp_path: Path, postgres: str) -> None:
+    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1", "td3_her"], "seeds": list(range(15))}]
+    spec = write_study(tmp_path, "pg_enqueue", groups, 2)
+    start = f"{time.time() + 3:.3f}"  # both processes are connected and spinning by then
+    both = [
+        subprocess.Popen(
+            [sys.executable, "-c", ENQUEUE, str(spec), postgres, start], env=ENV, stdout=subprocess.PIPE, text=True
+        )
+        for _ in (0, 1)
+    ]
+    added = [json.loads(process.communicate(timeout=120)[0]) for process in both]
+    assert sum(len(keys) for keys in added) == 30 and not set(added[0]) & set(added[1])
+    assert queue_rows(spec, postgres) == {key: ("waiting", 0) for key in added[0] + added[1]}
+
+
+def test_the_reordering_interleaving_replayed_trains_nothing_twice_and_completes_nothing_untrained(
+    tmp_path: Path, postgres: str
+) -> None:
+    """
+    0.3.0's hazard: ``run`` rewrote the waiting runs' keys one by one while a worker took one in between.
+
+    Replayed step by step on the new queue: a dead worker's run comes back, a second ``run`` enqueues
+    while two workers claim between its inserts. Keys never move: every run is claimed by one live
+    holder, the dead worker's claim matches nothing, and only a holder can complete.
+    """
+    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1", "td3_her"], "seeds": [0, 1]}]
+    spec = write_study(tmp_path, "pg_order", groups, 2)
+    loaded = study.Study.load(spec)
+    queue = study.open_queue(loaded, postgres, heartbeat=1, grace=2)
+    keys = [cell.key for cell in loaded.cells()]
+    ranks = {key: rank for rank, key in enumerate(keys)}
+    assert queue.enqueue(keys[2:], ranks) == keys[2:]  # a first `run` that queued the seed-1 runs only
+    dead = queue.claim("dead:1")
+    assert dead is not None and dead.key == keys[2]
+    time.sleep(2.5)
+    assert queue.reap() == 1  # its run is waiting again, with its own key, at its rank
+    # A second `run` queues the seed-0 runs one insert at a time; two workers claim in between.
+    other = study.open_queue(loaded, postgres)  # as another process would: the stored settings
+    assert (other.heartbeat, other.grace) == (1, 2)
+    assert other.enqueue([keys[0]], ranks) == [keys[0]]
+    a = queue.claim("a:2")
+    assert other.enqueue([keys[1]], ranks) == [keys[1]]
+    b = queue.claim("b:3")
+    assert other.enqueue(keys, ranks) == []  # everything is queued: nothing again
+    assert a is not None and b is not None and (a.key, b.key) == (keys[0], keys[1])
+    rows = queue.rows()
+    assert [rows[key]["state"] for key in keys] == ["running", "running", "waiting", "waiting"]
+    # The dead worker cannot beat or complete the run it lost; the run is claimed again by a live one.
+    assert not queue.beat(dead) and not queue.complete(dead, 1.0)
+    c, d = queue.claim("c:4"), queue.claim("d:5")
+    assert c is not None and d is not None and (c.key, d.key) == (keys[2], keys[3]) and c.token == dead.token + 1
+    assert not queue.complete(dead, 1.0) and queue.complete(c, 0.5)
+    assert queue_rows(spec, postgres) == {
+        keys[0]: ("running", 1),
+        keys[1]: ("running", 1),
+        keys[2]: ("complete", 2),
+        keys[3]: ("running", 1),
+    }
+    # Other settings for the same study are refused, with what to do.
+    with pytest.raises(ValueError, match=r"started with other settings: heartbeat 1 \(given 5\)"):
+        study.open_queue(loaded, postgres, heartbeat=5)
+
+
+def test_a_worker_cut_off_from_the_database_stops_training_and_writes_nothing(tmp_path: Path, postgres: str) -> None:
+    # 40 small epochs: still training well after the cut, which comes after the first.
+    group = {"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [4], "overrides": ["gradient_steps:10"]}
+    spec = write_study(tmp_path, "pg_cut", [group], 40)
+    runs = tmp_path / "runs"
+    loaded = study.Study.load(spec)
+    heartbeat, grace = 1, 10
+    assert study.enqueue(loaded, study.open_queue(loaded, postgres, heartbeat=heartbeat, grace=grace))
+    port = int(postgres.rsplit(":", 1)[1].split("/")[0])
+    proxy = CuttableProxy(port)
+    run = runs / "pg_cut" / "UR3Reach-v0" / "conther_v1" / "seed_4"
+    try:
+        cut_off = worker(spec, runs, postgres.replace(f":{port}/", f":{proxy.port}/"))
+        wait_for(lambda: (run / "checkpoints" / "epoch_0001").is_dir() or cut_off.poll() is not None, "a first checkpoint")
+        assert cut_off.poll() is None
+        training = children(cut_off.pid)
+        assert training
+        other = worker(spec, runs, postgres)
+        proxy.cut()
+        cut_at = time.monotonic()
+        # It gives the run up after grace - heartbeat seconds without a beat: its training process ends...
+        wait_for(lambda: not any(Path(f"/proc/{pid}").exists() for pid in training), "the cut-off training to stop", 60)
+        stopped_after = time.monotonic() - cut_at
+        assert stopped_after < grace, stopped_after  # ...before the run can be reaped
+        row = study.open_queue(loaded, postgres).rows()["UR3Reach-v0/conther_v1/seed_4"]
+        assert row["state"] == "running" and row["claim"] == 1  # nobody has taken it yet
+        out = other.communicate(timeout=900)[0]
+        assert other.returncode == 0 and "1 runs finished" in out, out[-3000:]
+    finally:
+        proxy.restore()
+    out_cut = cut_off.communicate(timeout=120)[0]
+    proxy.close()
+    assert cut_off.returncode == 0, out_cut[-3000:]
+    assert re.search(r"seed_4: stopped, no beat got through to the database for \d+ s; nothing of it is written", out_cut)
+    assert "finished, last-5" not in out_cut and "0 runs finished" in out_cut
+    assert queue_rows(spec, postgres) == {"UR3Reach-v0/conther_v1/seed_4": ("complete", 2)}
+    # The results are the second worker's run: its own rl_zoo3 folder's epochs, all four.
+    first, second = zoo_runs(run)
+    published = (tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_4.csv").read_text()
+    assert published == (second / "epochs.csv").read_text()
+    assert [int(row["epoch"]) for row in csv.DictReader(published.splitlines())] == list(range(1, 41))
