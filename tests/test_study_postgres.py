@@ -222,8 +222,10 @@ def test_a_worker_cut_off_from_the_database_stops_training_and_writes_nothing(tm
     assert re.search(r"seed_4: stopped, no beat got through to the database for \d+ s; nothing of it is written", out_cut)
     assert "finished, last-5" not in out_cut and "0 runs finished" in out_cut
     assert queue_rows(spec, postgres) == {"UR3Reach-v0/conther_v1/seed_4": ("complete", 2)}
-    # The results are the second worker's run: its own rl_zoo3 folder's epochs, all four.
+    # The results are the second worker's run: its own rl_zoo3 folder's epochs, all of them; the cut-off
+    # run's own folder stops short.
     first, second = zoo_runs(run)
+    assert 1 <= len(list(csv.DictReader(open(first / "epochs.csv")))) < 40
     published = (tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_4.csv").read_text()
     assert published == (second / "epochs.csv").read_text()
     assert [int(row["epoch"]) for row in csv.DictReader(published.splitlines())] == list(range(1, 41))
