@@ -1,0 +1,153 @@
+"""
+Fingerprints of trained models: what a refactor must leave bit for bit the same.
+
+Each case builds a seeded model on a UR3 task, trains it briefly (real env steps, real gradient
+steps), and records a hash of every parameter and the exact deterministic actions and critic values
+on a fixed batch of observations. ``tests/data/fingerprints_0.3.0.json`` holds those of sb3_conther
+0.3.0, written by::
+
+    python -m tests.fingerprints --write tests/data/fingerprints_0.3.0.json
+
+Float results depend on the CPU kernels torch dispatches to (``torch.backends.cpu.get_cpu_capability``):
+the record carries that tag, and bit-for-bit comparisons hold on machines with the same one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import platform
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from sb3_contrib import TQC
+from stable_baselines3 import SAC, TD3
+from stable_baselines3.common.noise import NormalActionNoise
+
+import conther_envs  # noqa: F401  (registers the UR3 tasks)
+from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper
+
+SMALL = dict(d_model=16, n_heads=2, n_layers=1, ff_dim=32, net_arch=[32, 32, 32])
+TRAIN: dict[str, Any] = dict(
+    learning_starts=100,
+    batch_size=32,
+    buffer_size=5_000,
+    train_freq=(1, "episode"),
+    gradient_steps=10,
+    seed=0,
+    device="cpu",
+    replay_buffer_class=ContextHerReplayBuffer,
+)
+STEPS = 300
+
+
+def _env(task: str, context_len: int | None) -> gym.Env:
+    env = gym.make(task)
+    return env if context_len is None else ContextWindowWrapper(env, context_len)
+
+
+def small(**extra: Any) -> dict[str, Any]:
+    """A new dict every time: SB3's SAC and TQC write ``use_sde`` into the policy_kwargs they are given."""
+    return {**SMALL, **extra}
+
+
+def _noise() -> NormalActionNoise:
+    return NormalActionNoise(np.zeros(6), 0.2 * np.ones(6))
+
+
+#: name -> how to build the model (every one trains STEPS env steps).
+CASES: dict[str, Callable[[], Any]] = {
+    "conther_v1_reach_k3": lambda: CONTHER(
+        "ContextTransformerPolicy", _env("UR3Reach-v0", 3), policy_kwargs=small(), action_noise=_noise(), **TRAIN
+    ),
+    "conther_v0_reach_k3": lambda: CONTHER(
+        "ContextTransformerPolicy",
+        _env("UR3Reach-v0", 3),
+        policy_kwargs=small(concat_last_step=False),
+        action_noise=_noise(),
+        **TRAIN,
+    ),
+    "conther_window_of_one_reach": lambda: CONTHER(
+        "ContextTransformerPolicy", _env("UR3Reach-v0", None), policy_kwargs=small(), action_noise=_noise(), **TRAIN
+    ),
+    "td3_context_reach_k3": lambda: TD3(
+        "ContextTransformerPolicy", _env("UR3Reach-v0", 3), policy_kwargs=small(), action_noise=_noise(), **TRAIN
+    ),
+    "sac_context_reach_k3": lambda: SAC("ContextTransformerPolicy", _env("UR3Reach-v0", 3), policy_kwargs=small(), **TRAIN),
+    "tqc_context_reach_k3": lambda: TQC(
+        "ContextTransformerPolicy", _env("UR3Reach-v0", 3), policy_kwargs=small(n_quantiles=5), **TRAIN
+    ),
+    "conther_v1_circle_k3": lambda: CONTHER(
+        "ContextTransformerPolicy", _env("UR3Circle-v0", 3), policy_kwargs=small(), action_noise=_noise(), **TRAIN
+    ),
+}
+
+
+def machine_tag() -> str:
+    """What float results depend on: the torch version and the CPU kernels it dispatches to."""
+    return f"torch {th.__version__}, {platform.machine()}, {th.backends.cpu.get_cpu_capability()}"
+
+
+def _observations(model: Any, n: int = 16) -> dict[str, np.ndarray]:
+    """A fixed batch: the env's own observations along a seeded random walk."""
+    env = model.get_env()
+    env.seed(123)
+    obs = env.reset()
+    rng = np.random.default_rng(7)
+    rows = []
+    for _ in range(n):
+        obs, *_ = env.step(rng.uniform(-1, 1, (1, 6)).astype(np.float32))
+        rows.append(obs)
+    return {key: np.concatenate([row[key] for row in rows]) for key in rows[0]}
+
+
+def _hex(array: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(array, dtype=np.float32).tobytes()).hexdigest()
+
+
+def fingerprint(name: str, models: Path | None = None) -> dict[str, Any]:
+    """Train case ``name`` and return its fingerprint; with ``models``, also save the model and its actions there."""
+    th.set_num_threads(1)
+    model = CASES[name]()
+    model.learn(STEPS)
+    obs = _observations(model)
+    actions, _ = model.predict(obs, deterministic=True)
+    if models is not None:
+        models.mkdir(parents=True, exist_ok=True)
+        model.save(models / f"{name}.zip")
+        np.savez(models / f"{name}.npz", actions=actions, **{f"obs_{key}": value for key, value in obs.items()})
+    tensors, _ = model.policy.obs_to_tensor(obs)
+    with th.no_grad():
+        q_values = model.critic(tensors, th.as_tensor(actions))
+    q = th.cat(q_values, dim=1) if isinstance(q_values, tuple) else q_values.flatten(1)
+    state = model.policy.state_dict()
+    return {
+        "n_updates": int(model._n_updates),
+        "parameters": {key: _hex(value.numpy()) for key, value in sorted(state.items())},
+        "parameter_sum": float(sum(value.double().sum() for value in state.values())),
+        "actions": actions.astype(np.float32).tolist(),
+        "actions_hash": _hex(actions),
+        "q_hash": _hex(q.numpy()),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--write", type=Path, required=True, help="the JSON file to write")
+    parser.add_argument("--code", required=True, help="which code this is, e.g. 'sb3_conther 0.3.0 (5afc89c)'")
+    parser.add_argument("--models", type=Path, default=None, help="also save these cases' models and actions here")
+    parser.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    args = parser.parse_args()
+    record = {"code": args.code, "machine": machine_tag(), "steps": STEPS}
+    record["cases"] = {name: fingerprint(name, args.models) for name in args.cases}
+    args.write.write_text(json.dumps(record, indent=1) + "\n")
+    print(f"wrote {len(args.cases)} fingerprints to {args.write} ({record['machine']})")
+
+
+if __name__ == "__main__":
+    main()
