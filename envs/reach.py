@@ -57,6 +57,9 @@ class UR3ReachEnv(MujocoUR3Env):
     | 60-62   | TCP position                                                                             | robot |
     | 63-68   | joint velocities (rad/s), only with ``include_velocities=True``                          | -     |
 
+    Under ``sb3_conther.ContextWindowWrapper(env, K, past_actions=True)`` every step of the window
+    also ends with the action taken before it (6 more floats, zeros at reset), and so does each token.
+
     ``achieved_goal``: the TCP position (3, robot frame). ``desired_goal``: the target (3, robot frame).
     The robot frame is the ``base`` body (on the table top, z up); the world frame has its origin on
     the floor under the base (the table top is at z = 0.75 m).

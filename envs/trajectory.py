@@ -213,6 +213,8 @@ _CARD_COMMON = """
     A Dict. ``observation`` (63 floats; 69 with ``include_velocities=True``): the robot's own
     state, as for UR3Reach-v0. Neither the target nor the obstacles are copied into it: they are
     in ``desired_goal`` only, which HER relabels (a copy would keep the old goal in relabelled samples).
+    Under ``sb3_conther.ContextWindowWrapper(env, K, past_actions=True)`` every step of the window
+    also ends with the action taken before it (6 more floats, zeros at reset), and so does each token.
 
     | Index   | Content                                                                                  | Frame |
     |---------|------------------------------------------------------------------------------------------|-------|

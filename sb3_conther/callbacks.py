@@ -169,10 +169,16 @@ class EpochEvalCallback(BaseCallback):
             raise ValueError("EpochEvalCallback cannot rebuild an unregistered env; pass eval_env=... explicitly.")
         window_len = window_len_of(train_env.observation_space)
         context_len = None if window_len is None else window_len - 1
+        past_actions = False
+        if context_len is not None:
+            try:  # the training window's own setting (through the training env's wrappers)
+                past_actions = bool(train_env.get_attr("past_actions", indices=[0])[0])
+            except AttributeError:
+                past_actions = False
 
         def make() -> gym.Env:
             env: gym.Env = Monitor(gym.make(spec.id, **spec.kwargs), info_keywords=("is_success",))
-            return ContextWindowWrapper(env, context_len) if context_len is not None else env
+            return ContextWindowWrapper(env, context_len, past_actions) if context_len is not None else env
 
         eval_env: VecEnv = DummyVecEnv([make])
         if self.model.seed is not None:

@@ -163,15 +163,33 @@ class Study:
         return study
 
     def _checked_contrasts(self, contrasts: Any, path: Path) -> list[tuple[str, str]]:
-        names = {str(group.get("name", group["task"])) for group in self.groups}
+        runs = {(cell.group, cell.variant) for cell in self.cells()}
+        groups = {group for group, _ in runs}
         checked = []
         for pair in contrasts:
-            if not (isinstance(pair, list) and len(pair) == 2 and all(str(item) in names for item in pair)):
-                raise ValueError(
-                    f"{path}: a contrast is a pair of group names, [ours, baseline], from {sorted(names)}; got {pair!r}"
-                )
+            if not (isinstance(pair, list) and len(pair) == 2):
+                raise ValueError(f"{path}: a contrast is a pair [ours, baseline] of groups or group/variant; got {pair!r}")
+            for item in map(str, pair):
+                group, _, variant = item.partition("/")
+                variants = sorted(v for g, v in runs if g == group)
+                if group not in groups or (variant and variant not in variants) or (not variant and len(variants) != 1):
+                    raise ValueError(
+                        f"{path}: contrast item {item!r} names no run set: give a group with one variant, or "
+                        f"<group>/<variant>, from groups {sorted(groups)}"
+                    )
             checked.append((str(pair[0]), str(pair[1])))
         return checked
+
+    def contrast_runs(self, item: str) -> tuple[str, str]:
+        """The (group, variant) a contrast item names: ``<group>/<variant>``, or a group of one variant."""
+        group, _, variant = item.partition("/")
+        if not variant:
+            (variant,) = {cell.variant for cell in self.cells() if cell.group == group}
+        return group, variant
+
+    def group_variants(self, group: str) -> list[str]:
+        """The variants a group declares, in its order."""
+        return list(dict.fromkeys(cell.variant for cell in self.cells() if cell.group == group))
 
     def cells(self) -> list[Cell]:
         ranked: list[tuple[int, Cell]] = []
@@ -483,13 +501,17 @@ def run_metrics(values: dict[str, np.ndarray], last: int = 5, threshold: float =
     }
 
 
-def read_results(folder: Path, epochs: int) -> tuple[dict[str, dict[int, dict[str, np.ndarray]]], list[str]]:
-    """Finished runs per variant and seed from a group's ``<folder>/<variant>/seed_<s>.csv``, and the partial ones."""
+def read_results(
+    folder: Path, epochs: int, variants: Sequence[str] | None = None
+) -> tuple[dict[str, dict[int, dict[str, np.ndarray]]], list[str]]:
+    """Finished runs per variant and seed from ``<folder>/<variant>/seed_<s>.csv`` (of ``variants``), and the partial ones."""
     finished: dict[str, dict[int, dict[str, np.ndarray]]] = {}
     partial = []
     for path in sorted(folder.glob("*/seed_*.csv")):
         values = compare.read_epochs(path)
         variant, seed = path.parent.name, int(path.stem.removeprefix("seed_"))
+        if variants is not None and variant not in variants:
+            continue
         if values and len(values["epoch"]) >= epochs:
             finished.setdefault(variant, {})[seed] = {key: value[:epochs] for key, value in values.items()}
         else:
@@ -513,7 +535,7 @@ def _order(variants: Sequence[str]) -> list[str]:
 
 def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5) -> tuple[str, dict[str, Any]]:
     """The Markdown table of one group, from its CSVs alone, and the numbers behind it."""
-    finished, partial = read_results(study.group_results(group), epochs)
+    finished, partial = read_results(study.group_results(group), epochs, study.group_variants(group))
     name = f"**{task}**" if group == task else f"**{group}** ({task})"
     lines = [
         f"{name}: {epochs} epochs of {study.episodes_per_epoch} episodes, "
@@ -598,7 +620,7 @@ def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> P
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    finished, _ = read_results(study.group_results(group), epochs)
+    finished, _ = read_results(study.group_results(group), epochs, study.group_variants(group))
     if not finished:
         return None
     panels = (("success_rate", "success rate (validation transitions)"), ("final_success_rate", "final-step success"))
@@ -718,15 +740,29 @@ def factorial_report(study: Study, last: int = 5) -> str:
                 clear = " (its interval excludes 0)" if low > 0 or high < 0 else ""
                 lines.append(f"- {names[f]} x {names[g]}: {_fmt(value, low, high, 1, True)}{clear}")
     if study.contrasts:
-        lines += ["", "Contrasts, percentage points of success rate:", ""]
+        lines += ["", contrasts_section(study, last)]
+    return "\n".join(lines)
 
-        def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
-            return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
 
-        for ours, other in study.contrasts:
-            a, b = cells[ours][1]["success"], cells[other][1]["success"]
-            text = _fmt(float(diff(a, b)), *bootstrap_interval([a, b], diff), 1, True) if len(a) and len(b) else "not yet"
-            lines.append(f"- {ours} minus {other}: {text}")
+def _success_over_seeds(study: Study, item: str, last: int) -> np.ndarray:
+    """The paper's metric of every finished seed of a contrast item's runs."""
+    group, variant = study.contrast_runs(item)
+    epochs = next(cell.epochs for cell in study.cells() if cell.group == group)
+    runs = read_results(study.group_results(group), epochs, [variant])[0].get(variant, {})
+    return np.array([run_metrics(runs[seed], last)["success"] for seed in sorted(runs)])
+
+
+def contrasts_section(study: Study, last: int = 5) -> str:
+    """The declared contrasts: ours minus the baseline in the paper's metric, with the bootstrap interval over seeds."""
+
+    def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+        return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
+
+    lines = ["Contrasts, percentage points of success rate [95 % bootstrap interval over seeds]:", ""]
+    for ours, other in study.contrasts:
+        a, b = _success_over_seeds(study, ours, last), _success_over_seeds(study, other, last)
+        text = _fmt(float(diff(a, b)), *bootstrap_interval([a, b], diff), 1, True) if len(a) and len(b) else "not yet"
+        lines.append(f"- {ours} minus {other}: {text}")
     return "\n".join(lines)
 
 
@@ -803,6 +839,8 @@ def report(study: Study, last: int = 5) -> str:
         table, _ = group_table(study, group, task, epochs, last)
         figure = plot_group(study, group, task, epochs, study.results)
         parts.append(table + (f"\n\n![{group}]({figure.name})" if figure else ""))
+    if study.contrasts and not study.factors:
+        parts.append(contrasts_section(study, last))
     compute = compute_table(study)
     if compute:
         parts.append("Compute per run (one torch thread each; machines differ about 3x, so the matmul speed):\n\n" + compute)

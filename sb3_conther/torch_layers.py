@@ -299,6 +299,9 @@ def goal_tokens(observations: dict[str, th.Tensor]) -> th.Tensor:
     """
     The per-step tokens ``cat(observation, desired_goal)`` of a batch of goal-env observations.
 
+    The observation is the env's, followed by the previous action when the window was built with
+    ``ContextWindowWrapper(past_actions=True)``; ``achieved_goal`` is not read.
+
     :param observations: Preprocessed Dict observation, batched, windowed (batch, K+1, dim) or not (batch, dim).
     :return: Tokens of shape (batch, window_len, obs_dim + goal_dim); a window of one without a window.
     """
@@ -310,9 +313,11 @@ class ContextTransformerExtractor(BaseFeaturesExtractor):
     """
     Context Transformer features extractor (CONTHER, section II-C).
 
-    Tokens are the per-step concatenation (observation, desired_goal) of the window; ``achieved_goal``
-    is not read. The output is the TrXL-I encoding of the last token, followed, when
-    ``concat_last_step`` is True (CONTHER-v1), by the raw last-step token.
+    Tokens are the per-step concatenation (observation, desired_goal) of the window, the observation
+    ending with the previous action under ``ContextWindowWrapper(past_actions=True)``;
+    ``achieved_goal`` is not read. The output is the TrXL-I encoding of the last token, followed,
+    when ``concat_last_step`` is True (CONTHER-v1), by the raw last-step token (that step's
+    observation, previous action included, and desired goal).
 
     Paper: https://arxiv.org/abs/2503.15895
 

@@ -55,25 +55,65 @@ class ContextWindowWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     The policy stays stateless: rollouts, evaluation and videos all see windows.
 
+    With ``past_actions=True`` each step's ``observation`` ends with the action taken before that
+    step (zeros at reset, where the window is padded with the first step like everything else), as
+    the memory of LSTM-TD3 (Meng et al. 2021) and the recurrent off-policy baselines of Ni et al.
+    (2022) reads past actions. Under an action delay the pending actions are then in the window. A
+    policy token, ``cat(observation, desired_goal)``, holds it too, and so does CONTHER-v1's raw
+    last-step vector; ``ContextHerReplayBuffer`` stores and rebuilds it as the rest of the
+    observation, and relabelling does not touch it.
+
     :param env: A goal env (Dict observation space with ``observation``, ``achieved_goal`` and
         ``desired_goal``, each one-dimensional).
     :param context_len: K, the number of previous steps the window carries (the paper uses 6).
         0 gives windows of one step.
+    :param past_actions: Append the previous action to each step's ``observation`` (a one-dimensional
+        Box action space only).
     """
 
-    def __init__(self, env: gym.Env, context_len: int = 6) -> None:
+    def __init__(self, env: gym.Env, context_len: int = 6, past_actions: bool = False) -> None:
         # Recorded so that gymnasium can rebuild the wrapped env from its spec (env checker, pickling by spec).
-        gym.utils.RecordConstructorArgs.__init__(self, context_len=context_len)
+        gym.utils.RecordConstructorArgs.__init__(self, context_len=context_len, past_actions=past_actions)
         gym.Wrapper.__init__(self, env)
         if isinstance(context_len, bool) or not isinstance(context_len, (int, np.integer)):
             raise TypeError(f"context_len must be an int (the number of previous steps K), got {context_len!r}.")
         if context_len < 0:
             raise ValueError(f"context_len must be >= 0 (0 gives windows of one step), got {context_len}.")
+        if not isinstance(past_actions, (bool, np.bool_)):
+            raise TypeError(
+                f"past_actions must be True or False (append the previous action to each step's observation), "
+                f"got {past_actions!r}."
+            )
         space = check_goal_space(env.observation_space, what=f"ContextWindowWrapper's env ({env})")
         self.context_len = int(context_len)
         self.window_len = self.context_len + 1
+        self.past_actions = bool(past_actions)
         self.windowed_keys = tuple(key for key in space.spaces if key != "achieved_goal")
         new_spaces: dict[str, spaces.Space] = {}
+        if self.past_actions:
+            action_space = env.action_space
+            if not isinstance(action_space, spaces.Box) or len(action_space.shape) != 1:
+                raise ValueError(
+                    f"past_actions=True appends the previous action to the observation, which needs a one-dimensional "
+                    f"Box action space; {env} has {action_space}. Pass past_actions=False."
+                )
+            obs_space = space["observation"]
+            if not isinstance(obs_space, spaces.Box) or len(obs_space.shape) != 1:
+                raise ValueError(
+                    f"past_actions=True appends the previous action to the observation, which needs a one-dimensional "
+                    f"Box observation; {env} has {obs_space}. Pass past_actions=False."
+                )
+            self._no_action = np.zeros(action_space.shape, obs_space.dtype)
+            space = spaces.Dict(
+                {
+                    **space.spaces,
+                    "observation": spaces.Box(
+                        low=np.concatenate([obs_space.low, action_space.low.astype(obs_space.dtype)]),
+                        high=np.concatenate([obs_space.high, action_space.high.astype(obs_space.dtype)]),
+                        dtype=obs_space.dtype,  # type: ignore[arg-type]
+                    ),
+                }
+            )
         for key, subspace in space.spaces.items():
             if key not in self.windowed_keys:
                 new_spaces[key] = subspace
@@ -116,15 +156,22 @@ class ContextWindowWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 out[key] = np.array(obs[key], copy=True)
         return {key: out[key] for key in self._keys}
 
+    def _with_action(self, obs: dict[str, np.ndarray], action: Any | None) -> dict[str, np.ndarray]:
+        """``obs`` with ``action`` (the one taken before this step; None at reset) after its observation."""
+        if not self.past_actions:
+            return obs
+        taken = self._no_action if action is None else np.asarray(action, self._no_action.dtype).reshape(self._no_action.shape)
+        return {**obs, "observation": np.concatenate([np.asarray(obs["observation"]), taken])}
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict]:
         obs, info = self.env.reset(seed=seed, options=options)
-        return self._fill(obs), info
+        return self._fill(self._with_action(obs, None)), info
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], SupportsFloat, bool, bool, dict[str, Any]]:
         if not self._windows:
             raise RuntimeError("ContextWindowWrapper.step() was called before reset(); call env.reset() first.")
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return self._push(obs), reward, terminated, truncated, info
+        return self._push(self._with_action(obs, action)), reward, terminated, truncated, info
 
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> Any:
         """

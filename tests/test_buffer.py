@@ -42,9 +42,12 @@ class RecordWindows(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-def make_env(k: int, n_envs: int, env_cls: type[CountingGoalEnv] = CountingGoalEnv) -> DummyVecEnv:
+def make_env(k: int, n_envs: int, env_cls: type[CountingGoalEnv] = CountingGoalEnv, past_actions: bool = False) -> DummyVecEnv:
     return DummyVecEnv(
-        [lambda c=c: RecordWindows(ContextWindowWrapper(env_cls(column=c), context_len=k)) for c in range(n_envs)]
+        [
+            lambda c=c: RecordWindows(ContextWindowWrapper(env_cls(column=c), context_len=k, past_actions=past_actions))
+            for c in range(n_envs)
+        ]
     )
 
 
@@ -54,10 +57,11 @@ def fill(
     steps_per_env: int = 100,
     buffer_size: int = 40,
     env_cls: type[CountingGoalEnv] = CountingGoalEnv,
+    past_actions: bool = False,
     **buffer_kwargs: Any,
 ) -> tuple[TD3, DummyVecEnv]:
     """Random-action rollouts stored through SB3's own collection path (no gradient step)."""
-    env = make_env(k, n_envs, env_cls)
+    env = make_env(k, n_envs, env_cls, past_actions)
     model = TD3(
         "MultiInputPolicy",
         env,
@@ -103,13 +107,14 @@ def episode_length(seen: dict[tuple[int, int, int], Any], c: int, e: int) -> int
 
 @pytest.mark.parametrize("k", [0, 1, 3, 6])
 @pytest.mark.parametrize("n_envs", [1, 2])
-def test_windows_equal_the_wrappers(k: int, n_envs: int) -> None:
-    model, env = fill(k, n_envs, goal_selection_strategy="future", n_sampled_goal=4)
+@pytest.mark.parametrize("past_actions", [False, True])
+def test_windows_equal_the_wrappers(k: int, n_envs: int, past_actions: bool) -> None:
+    model, env = fill(k, n_envs, goal_selection_strategy="future", n_sampled_goal=4, past_actions=past_actions)
     buffer = model.replay_buffer
     assert isinstance(buffer, ContextHerReplayBuffer)
     # Wrapped around at least twice, and single steps stored only.
     assert model.num_timesteps // n_envs >= 2 * buffer.buffer_size
-    assert buffer.observations["observation"].shape == (buffer.buffer_size, n_envs, 4)
+    assert buffer.observations["observation"].shape == (buffer.buffer_size, n_envs, 6 if past_actions else 4)
     seen = records(env)
     batch = 600
     data = sample(buffer, batch)
@@ -122,9 +127,15 @@ def test_windows_equal_the_wrappers(k: int, n_envs: int) -> None:
         lengths_seen.add(length)
         expected, expected_next = seen[(c, e, t)], seen[(c, e, t + 1)]
         assert data["obs"]["observation"].shape[1] == k + 1
+        # Relabelled or not, the observations (past actions included) are the wrapper's.
         for key in ("observation", "achieved_goal"):
             np.testing.assert_array_equal(data["obs"][key][i], expected[key])
             np.testing.assert_array_equal(data["next_obs"][key][i], expected_next[key])
+        if past_actions:
+            # Independently of the wrapper: the next step's past action is the action stored for this transition.
+            np.testing.assert_array_equal(data["next_obs"]["observation"][i, -1, 4:], data["actions"][i])
+            # CountingGoalEnv keeps the previous action's first component, rounded, at column 3; zeros at reset.
+            np.testing.assert_allclose(data["obs"]["observation"][i, :, 4], data["obs"]["observation"][i, :, 3], atol=5e-4)
         terminated = t + 1 == length and e % 3 == 0
         assert data["dones"][i] == float(terminated)
         ends[terminated] += t + 1 == length
@@ -384,3 +395,78 @@ def test_wrapper_windows_and_reward() -> None:
         env.compute_reward(np.zeros((5, 3)), np.zeros((5, 2, 3)), {})
     with pytest.raises(ValueError, match="already be windowed"):
         ContextWindowWrapper(env, context_len=2)
+
+
+def test_wrapper_past_actions_follow_the_actions_taken_across_episodes() -> None:
+    """Each step's observation ends with the action taken before it; zeros at reset, padded like the rest."""
+    env = ContextWindowWrapper(CountingGoalEnv(lengths=(3, 4)), context_len=2, past_actions=True)
+    assert env.observation_space["observation"].shape == (3, 6)
+    np.testing.assert_array_equal(env.observation_space["observation"].low[-1, 4:], [-1, -1])
+    rng = np.random.default_rng(0)
+    for episode, length in enumerate((3, 4, 3)):
+        obs, _ = env.reset()
+        np.testing.assert_array_equal(obs["observation"][:, 4:], np.zeros((3, 2)))  # the first step, repeated
+        taken = [np.zeros(2, np.float32)] * 3  # the padding: the first step's "previous action"
+        for t in range(1, length + 1):
+            action = rng.uniform(-1, 1, 2).astype(np.float32)
+            obs, _, terminated, truncated, _ = env.step(action)
+            taken.append(action)
+            np.testing.assert_array_equal(obs["observation"][:, 4:], np.stack(taken[-3:]))
+            np.testing.assert_array_equal(obs["observation"][:, 1], [episode] * 3)
+            assert obs["observation"][-1, 2] == t
+        assert terminated or truncated
+
+
+def test_past_actions_save_and_load_in_a_fresh_process(tmp_path: Any) -> None:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from sb3_conther import CONTHER
+
+    env = ContextWindowWrapper(CountingGoalEnv(), context_len=3, past_actions=True)
+    model = CONTHER(
+        "ContextTransformerPolicy",
+        env,
+        replay_buffer_class=ContextHerReplayBuffer,
+        policy_kwargs=dict(d_model=16, n_heads=2, ff_dim=16, net_arch=[16]),
+        learning_starts=20,
+        batch_size=16,
+        seed=0,
+        device="cpu",
+    )
+    model.learn(60)
+    model.save(tmp_path / "model.zip")
+    obs = {key: np.stack([value] * 2) for key, value in env.reset()[0].items()}
+    obs["observation"][1, -1, 4:] = [0.5, -0.25]  # the actor reads the past action
+    np.savez(tmp_path / "obs.npz", **obs)
+    actions, _ = model.predict(obs, deterministic=True)
+    assert not np.array_equal(actions[0], actions[1])
+    script = f"""
+import numpy as np
+from sb3_conther import CONTHER, ContextWindowWrapper
+from tests.counting_env import CountingGoalEnv
+env = ContextWindowWrapper(CountingGoalEnv(), 3, past_actions=True)
+model = CONTHER.load({str(tmp_path / "model.zip")!r}, env=env, device="cpu")
+assert model.observation_space["observation"].shape == (4, 6)
+np.save({str(tmp_path / "actions.npy")!r}, model.predict(dict(np.load({str(tmp_path / "obs.npz")!r})), deterministic=True)[0])
+"""
+    subprocess.run([sys.executable, "-c", script], check=True, cwd=Path(__file__).resolve().parents[1])
+    np.testing.assert_array_equal(np.load(tmp_path / "actions.npy"), actions)
+    # Without the option the spaces differ, and loading says so.
+    with pytest.raises(ValueError, match="Observation spaces do not match"):
+        CONTHER.load(tmp_path / "model.zip", env=ContextWindowWrapper(CountingGoalEnv(), 3), device="cpu")
+
+
+def test_bad_past_actions_are_refused_naming_the_option() -> None:
+    with pytest.raises(TypeError, match="past_actions must be True or False"):
+        ContextWindowWrapper(CountingGoalEnv(), context_len=3, past_actions="yes")  # type: ignore[arg-type]
+
+    class DiscreteGoalEnv(CountingGoalEnv):
+        def __init__(self) -> None:
+            super().__init__()
+            self.action_space = spaces.Discrete(3)  # type: ignore[assignment]
+
+    with pytest.raises(ValueError, match=r"past_actions=True .* one-dimensional Box action space.*Pass past_actions=False"):
+        ContextWindowWrapper(DiscreteGoalEnv(), context_len=3, past_actions=True)
+    ContextWindowWrapper(DiscreteGoalEnv(), context_len=3)  # without the option, any action space

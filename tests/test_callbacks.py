@@ -57,6 +57,17 @@ def test_validation_without_normalisation_is_a_plain_vec_env() -> None:
     assert type(callback.eval_env) is DummyVecEnv and len(callback.history) == 1
 
 
+def test_validation_keeps_the_training_windows_past_actions_and_env_settings() -> None:
+    make = lambda: ContextWindowWrapper(Monitor(gym.make("UR3Reach-v0", action_delay=2)), 2, past_actions=True)  # noqa: E731
+    model = _model(DummyVecEnv([make]))
+    callback = EpochEvalCallback(episodes_per_epoch=2, n_eval_episodes=1)
+    model.learn(100, callback=callback)
+    assert len(callback.history) == 1
+    assert callback.eval_env.observation_space == model.observation_space
+    assert callback.eval_env.get_attr("past_actions") == [True]
+    assert callback.eval_env.get_attr("action_delay") == [2]
+
+
 def _normalised_run(checkpoints, steps: int, keep: bool = False) -> tuple[CONTHER, EpochEvalCallback]:
     train = VecNormalize(DummyVecEnv([lambda: ContextWindowWrapper(Monitor(gym.make("UR3Reach-v0")), 2)]), gamma=0.95)
     model = _model(train, train_freq=(1, "episode"), gradient_steps=4)

@@ -294,10 +294,15 @@ def test_committed_results_match_the_published_tables() -> None:
         if begin not in text:
             continue
         published = begin + text.split(begin, 1)[1].split(study.DOCS_END.format(name=loaded.name), 1)[0]
-        tables = "\n\n".join(
-            study.group_table(loaded, group, task, epochs)[0]
-            for group, (task, epochs) in {c.group: (c.task, c.epochs) for c in loaded.cells()}.items()
-        )
+        if loaded.factors:
+            tables = study.factorial_report(loaded)
+        else:
+            tables = "\n\n".join(
+                study.group_table(loaded, group, task, epochs)[0]
+                for group, (task, epochs) in {c.group: (c.task, c.epochs) for c in loaded.cells()}.items()
+            )
+            if loaded.contrasts:
+                tables += "\n\n" + study.contrasts_section(loaded)
         expected = study.docs_block(loaded, tables, docs).split(study.DOCS_END.format(name=loaded.name))[0]
         # The tables (not the compute section, which depends on nothing recomputable) must be identical.
         for table_line in [line for line in expected.splitlines() if line.startswith("|") or line.startswith("- ")]:
@@ -443,7 +448,8 @@ def test_factorial_study_mistakes_say_what_to_change(tmp_path: Path) -> None:
     spec = yaml.safe_load(path.read_text())
     for change, message in [
         ({"factors": {"a": ["a0", "a1"], "b": ["b0", "b1"]}}, r"'levels' names a level of every factor \(a, b\)"),
-        ({"factors": {"a": ["a0", "a1"]}, "contrasts": [["x", "y"]]}, "a contrast is a pair of group names"),
+        ({"factors": {"a": ["a0", "a1"]}, "contrasts": [["x", "y"]]}, "contrast item 'y' names no run set"),
+        ({"factors": {"a": ["a0", "a1"]}, "contrasts": [["x"]]}, r"a contrast is a pair \[ours, baseline\]"),
         (
             {"factors": {"a": ["a0", "a1"]}, "groups": [{**group, "variants": ["td3_her", "conther_v1"]}]},
             "a group is one cell: give it one variant",
