@@ -317,6 +317,28 @@ class CONTHER(TD3):
         q_term = self._actor_q_values(observations, actions).mean()
         return penalty - q_term, penalty, q_term
 
+    def critic_loss(self, data: Any) -> th.Tensor:
+        """
+        TD3's critic loss on a batch: the sum over critics of the mean squared error to the clipped
+        double-Q target with target policy smoothing (Algorithm 1, ``y_i`` and ``L_j``).
+
+        :param data: A replay buffer sample.
+        :return: The loss (a scalar with its graph; the target carries none).
+        """
+        discounts = data.discounts if data.discounts is not None else self.gamma
+        with th.no_grad():
+            # TD3's own draw, so that the TD3 settings reproduce TD3 number for number.
+            noise = data.actions.clone().normal_(0, self.target_policy_noise)
+            noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip)
+            next_actions = (self.actor_target(data.next_observations) + noise).clamp(-1, 1)
+            next_q = th.cat(self.critic_target(data.next_observations, next_actions), dim=1)
+            next_q = th.min(next_q, dim=1, keepdim=True).values
+            target_q = data.rewards + (1 - data.dones) * discounts * next_q
+        current_q = self.critic(data.observations, data.actions)
+        loss = sum(F.mse_loss(q, target_q) for q in current_q)
+        assert isinstance(loss, th.Tensor)
+        return loss
+
     def _update_targets(self) -> None:
         """One soft update of the actor and critic targets (batch-norm statistics are copied, as in TD3)."""
         polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
@@ -332,22 +354,8 @@ class CONTHER(TD3):
         for _ in range(gradient_steps):
             self._n_updates += 1
             data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            discounts = data.discounts if data.discounts is not None else self.gamma
 
-            # Critic target: clipped double Q with target policy smoothing (TD3; Algorithm 1, y_i)
-            with th.no_grad():
-                # TD3's own draw, so that the TD3 settings reproduce TD3 number for number.
-                noise = data.actions.clone().normal_(0, self.target_policy_noise)
-                noise = noise.clamp(-self.target_noise_clip, self.target_noise_clip)
-                next_actions = (self.actor_target(data.next_observations) + noise).clamp(-1, 1)
-                next_q = th.cat(self.critic_target(data.next_observations, next_actions), dim=1)
-                next_q = th.min(next_q, dim=1, keepdim=True).values
-                target_q = data.rewards + (1 - data.dones) * discounts * next_q
-
-            # Critic loss: sum over critics of the mean squared TD error (Algorithm 1, L_j)
-            current_q = self.critic(data.observations, data.actions)
-            critic_loss = sum(F.mse_loss(q, target_q) for q in current_q)
-            assert isinstance(critic_loss, th.Tensor)
+            critic_loss = self.critic_loss(data)
             self.critic.optimizer.zero_grad()
             critic_loss.backward()
             self.critic.optimizer.step()

@@ -613,39 +613,51 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
     return "\n".join(lines), numbers
 
 
-def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> Path | None:
-    """Success rate and final-step success against env steps, mean and 95 % bootstrap band over seeds."""
+def plot_curves(
+    study: Study, curves: dict[str, list[dict[str, np.ndarray]]], title: str, path: Path, bands: bool = True
+) -> Path | None:
+    """
+    Success rate and final-step success against env steps: per line, the mean over its runs.
+
+    :param curves: label -> the runs (each a CSV's columns) of one line.
+    :param bands: Also shade the 95 % bootstrap band over runs.
+    :return: ``path``, or None when there is nothing to draw.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    finished, _ = read_results(study.group_results(group), epochs, study.group_variants(group))
-    if not finished:
+    if not curves:
         return None
     panels = (("success_rate", "success rate (validation transitions)"), ("final_success_rate", "final-step success"))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    for ax, (key, title) in zip(axes, panels, strict=True):
-        for variant in _order(list(finished)):
-            seeds = sorted(finished[variant])
-            runs = np.stack([finished[variant][seed][key] for seed in seeds])
-            x = finished[variant][seeds[0]]["timesteps"]  # env steps at each epoch's end, as in the CSV
-            mean = runs.mean(axis=0)
-            (line,) = ax.plot(x, mean, label=f"{LABELS.get(variant, variant)} ({compare.seeds_label(runs.shape[0])})")
-            if runs.shape[0] > 1:
-                bands = np.array([bootstrap_interval([runs[:, i]], _mean, n_resamples=2000) for i in range(runs.shape[1])])
-                ax.fill_between(x, bands[:, 0], bands[:, 1], color=line.get_color(), alpha=0.2)
-        ax.set_title(title)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6) if len(curves) <= 6 else (12, 4.2))
+    for ax, (key, panel) in zip(axes, panels, strict=True):
+        for index, (label, runs) in enumerate(curves.items()):
+            values = np.stack([run[key] for run in runs])
+            x = runs[0]["timesteps"]  # env steps at each epoch's end, as in the CSV
+            style = "-" if index < 10 else "--"  # matplotlib's cycle has 10 colours
+            (line,) = ax.plot(x, values.mean(axis=0), style, label=f"{label} ({compare.seeds_label(len(runs))})")
+            if bands and len(runs) > 1:
+                band = np.array([bootstrap_interval([values[:, i]], _mean, n_resamples=2000) for i in range(values.shape[1])])
+                ax.fill_between(x, band[:, 0], band[:, 1], color=line.get_color(), alpha=0.2)
+        ax.set_title(panel)
         ax.set_xlabel(f"env steps (an epoch is {study.episodes_per_epoch} episodes)")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"{study.name}, {group}: mean over seeds, 95 % bootstrap band")
+    axes[0].legend(fontsize=8 if len(curves) <= 6 else 7)
+    fig.suptitle(title)
     fig.tight_layout()
-    path = out / f"{group}.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> Path | None:
+    """A group's variants: mean and 95 % bootstrap band over seeds."""
+    finished, _ = read_results(study.group_results(group), epochs, study.group_variants(group))
+    curves = {LABELS.get(v, v): [finished[v][seed] for seed in sorted(finished[v])] for v in _order(list(finished))}
+    return plot_curves(study, curves, f"{study.name}, {group}: mean over seeds, 95 % bootstrap band", out / f"{group}.png")
 
 
 def _cell_runs(study: Study, last: int) -> dict[str, tuple[dict[str, str], dict[str, np.ndarray], list[int]]]:
@@ -767,41 +779,16 @@ def contrasts_section(study: Study, last: int = 5) -> str:
 
 
 def plot_cells(study: Study, out: Path) -> Path | None:
-    """Success rate and final-step success of every group of a factorial study, mean over its seeds."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Every group of a factorial study: the mean over its seeds (no bands: a dozen lines)."""
     curves: dict[str, list[dict[str, np.ndarray]]] = {}
     for group in study.groups:
         name = str(group.get("name", group["task"]))
-        task = str(group["task"])
-        epochs = int(group.get("epochs", study.epochs) or compare.PAPER_EPOCHS.get(task, 20))
-        finished, _ = read_results(study.group_results(name), epochs)
-        runs = finished.get(str(group["variants"][0]), {})
+        (variant,) = study.group_variants(name)
+        epochs = next(cell.epochs for cell in study.cells() if cell.group == name)
+        runs = read_results(study.group_results(name), epochs, [variant])[0].get(variant, {})
         if runs:
             curves[name] = [runs[seed] for seed in sorted(runs)]
-    if not curves:
-        return None
-    panels = (("success_rate", "success rate (validation transitions)"), ("final_success_rate", "final-step success"))
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
-    for ax, (key, title) in zip(axes, panels, strict=True):
-        for index, (name, seeds) in enumerate(curves.items()):
-            mean = np.mean([run[key] for run in seeds], axis=0)
-            style = "-" if index < 10 else "--"
-            ax.plot(seeds[0]["timesteps"], mean, style, label=f"{name} ({compare.seeds_label(len(seeds))})")
-        ax.set_title(title)
-        ax.set_xlabel(f"env steps (an epoch is {study.episodes_per_epoch} episodes)")
-        ax.set_ylim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
-    fig.suptitle(f"{study.name}: mean over seeds")
-    fig.tight_layout()
-    path = out / "cells.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return plot_curves(study, curves, f"{study.name}: mean over seeds", out / "cells.png", bands=False)
 
 
 def compute_table(study: Study) -> str:

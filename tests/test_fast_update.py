@@ -13,7 +13,6 @@ import torch as th
 from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.logger import configure
 from torch import nn
-from torch.nn import functional as F
 
 from sb3_conther.conther import CONTHER
 from sb3_conther.policies import (
@@ -92,14 +91,7 @@ def losses(model: CONTHER, batch_size: int = 64) -> dict[str, Any]:
     """
     data = sample(model, batch_size)
     th.manual_seed(7)  # the target policy noise
-    with th.no_grad():
-        noise = data.actions.clone().normal_(0, model.target_policy_noise)
-        noise = noise.clamp(-model.target_noise_clip, model.target_noise_clip)
-        next_actions = (model.actor_target(data.next_observations) + noise).clamp(-1, 1)
-        next_q = th.cat(model.critic_target(data.next_observations, next_actions), dim=1).min(dim=1, keepdim=True).values
-        target_q = data.rewards + (1 - data.dones) * model.gamma * next_q
-    critic_loss = sum(F.mse_loss(q, target_q) for q in model.critic(data.observations, data.actions))
-    assert isinstance(critic_loss, th.Tensor)
+    critic_loss = model.critic_loss(data)
     model.policy.zero_grad()
     critic_loss.backward()
     critic_grads = grads_of(model, "critic.")
