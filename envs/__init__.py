@@ -10,11 +10,24 @@ Importing the package registers the task ids with gymnasium::
 
 from __future__ import annotations
 
+import contextlib
+import io
+import sys
+
 from gymnasium.envs.registration import register, registry
 
-from conther_envs.reach import UR3ReachEnv
-from conther_envs.trajectory import UR3CircleEnv, UR3SinusoidEnv, UR3SpiralEnv, UR3TrajectoryEnv
-from conther_envs.ur3_env import HOME_QPOS, JOINT_NAMES, LINK_NAMES, SPEED_LIMITS, UR3_JOINT_ACCELERATION, MujocoUR3Env
+# gymnasium-robotics (1.2.1-1.4.2) prints a notice to stderr when imported, about the rewards of its
+# Adroit hand tasks, which this package does not use: import it once here with that line held back
+# and anything else it prints passed on.
+with contextlib.redirect_stderr(io.StringIO()) as _printed:
+    import gymnasium_robotics  # noqa: F401
+_other = [line for line in _printed.getvalue().splitlines() if not line.startswith("AdroitHandRelocateDense-v1")]
+if _other:
+    print("\n".join(_other), file=sys.stderr)
+
+from conther_envs.reach import UR3ReachEnv  # noqa: E402
+from conther_envs.trajectory import UR3CircleEnv, UR3SinusoidEnv, UR3SpiralEnv, UR3TrajectoryEnv  # noqa: E402
+from conther_envs.ur3_env import HOME_QPOS, JOINT_NAMES, LINK_NAMES, SPEED_LIMITS, UR3_JOINT_ACCELERATION, MujocoUR3Env  # noqa: E402
 
 #: (id, entry point, episode length in env steps). The trajectory tasks with obstacles join this list.
 TASKS: tuple[tuple[str, str, int], ...] = (

@@ -129,6 +129,24 @@ class EpochEvalCallback(BaseCallback):
             writer.writerow(EPOCH_FIELDS)
             writer.writerows([row[key] for key in EPOCH_FIELDS] for row in self.history)
 
+    def _on_training_start(self) -> None:
+        # A budget shorter than what is left of the current epoch writes no epoch at all: say so now.
+        spec = self.training_env.get_attr("spec", indices=[0])[0]
+        steps = getattr(spec, "max_episode_steps", None)
+        if not steps:
+            return
+        left = int(self.locals.get("total_timesteps", 0)) - self.model.num_timesteps
+        episodes_to_go = self.episodes_per_epoch - self.episodes % self.episodes_per_epoch
+        if left < episodes_to_go * steps:
+            warnings.warn(
+                f"EpochEvalCallback: this run has {left} env steps left, fewer than the {episodes_to_go} episodes of "
+                f"{steps} steps ({episodes_to_go * steps} steps) the next epoch needs: it will validate nothing and "
+                "write no epoch (epochs.csv, epoch/* metrics). Raise the budget (rl_zoo3's -n) or shorten the epochs "
+                "with episodes_per_epoch (rl_zoo3: --hyperparams \"callback:[{'sb3_conther.callbacks.EpochEvalCallback': "
+                'dict(episodes_per_epoch=2)}]").',
+                stacklevel=2,
+            )
+
     # ------------------------------------------------------------------ checkpoints
     #: This callback's attributes that a resumed run needs.
     _STATE = ("episodes", "epoch", "history", "_actor_losses", "_critic_losses", "_last_updates", "solved", "_actor_terms")

@@ -4,23 +4,28 @@ from __future__ import annotations
 
 import io
 import pathlib
+import warnings
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from sb3_contrib.tqc.policies import TQCPolicy
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, Schedule
 from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
+from stable_baselines3.sac.policies import SACPolicy
 from stable_baselines3.td3 import TD3
 from stable_baselines3.td3.policies import MlpPolicy, MultiInputPolicy, TD3Policy
 from torch.nn import functional as F
 
 from sb3_conther.mlp_policies import MLP_POLICY_ALIAS, MlpTD3Policy
 from sb3_conther.policies import POLICY_ALIAS, ContextCritic, TransformerTD3Policy
+from sb3_conther.version import __version__
 from sb3_conther.wrappers import window_len_of
 
 SelfCONTHER = TypeVar("SelfCONTHER", bound="CONTHER")
@@ -87,6 +92,38 @@ def check_goal_not_copied(saved: spaces.Space, given: spaces.Space) -> None:
             "0.2.0 the observation holds the robot's state only and the goal is read from desired_goal. Such a "
             "model cannot be used with the current envs: train it again."
         )
+
+
+def check_saved_algorithm(data: dict[str, Any], loader: str) -> None:
+    """
+    Raise a ValueError that names the algorithm a zip was saved by when it is not a TD3 policy's.
+
+    :param data: The zip's data (``load_from_zip_file``).
+    :param loader: The class ``load`` was called on.
+    """
+    policy = data.get("policy_class")
+    if not isinstance(policy, type) or issubclass(policy, TD3Policy):
+        return
+    owners = {SACPolicy: "stable_baselines3.SAC", TQCPolicy: "sb3_contrib.TQC"}
+    owner = next((name for base, name in owners.items() if issubclass(policy, base)), None)
+    saved_by = f"{owner}'s" if owner else "another algorithm's"
+    raise ValueError(
+        f"This zip holds a {policy.__name__}, {saved_by} policy, not a TD3 policy: {loader}.load cannot read it. "
+        + (f"Load it with {owner}.load(path, env=...)." if owner else "Load it with the algorithm that saved it.")
+    )
+
+
+def check_saved_version(data: dict[str, Any]) -> None:
+    """Warn, naming both versions, when a zip was saved by another sb3_conther version (before 0.4.0 none is recorded)."""
+    saved = data.get("sb3_conther_version")
+    if saved == __version__:
+        return
+    what = f"sb3_conther {saved}" if saved else "sb3_conther 0.3.0 or older (no version recorded)"
+    warnings.warn(
+        f"This model was saved by {what}; this is sb3_conther {__version__}. Models of 0.2.0 and later "
+        "load here; CHANGELOG.md lists what changed between versions.",
+        stacklevel=3,
+    )
 
 
 class CONTHER(TD3):
@@ -216,6 +253,8 @@ class CONTHER(TD3):
         self.action_l2 = float(action_l2)
         self.actor_q = actor_q
         self.target_update = target_update
+        #: Saved with the model: loading it with another version says which saved it.
+        self.sb3_conther_version = __version__
         if _init_setup_model:
             self._setup_model()
 
@@ -244,8 +283,22 @@ class CONTHER(TD3):
         force_reset: bool = True,
         **kwargs: Any,
     ) -> SelfCONTHER:
+        data, _, _ = load_from_zip_file(path, device="cpu", custom_objects=custom_objects, load_data=True)
+        if isinstance(path, io.BufferedIOBase):
+            path.seek(0)
+        if data is not None:
+            check_saved_algorithm(data, cls.__name__)
+            check_saved_version(data)
+            buffer = data.get("replay_buffer_class")
+            if env is None and isinstance(buffer, type) and issubclass(buffer, HerReplayBuffer):
+                raise ValueError(
+                    f"This model trains with {buffer.__name__}, which needs its env to compute rewards: pass env= "
+                    f"(e.g. {cls.__name__}.load(path, env=ContextWindowWrapper(gym.make(env_id), context_len=K))). To only "
+                    "predict, load without the buffer: custom_objects={'replay_buffer_class': None, "
+                    "'replay_buffer_kwargs': {}}."
+                )
         try:
-            return super().load(  # type: ignore[misc]
+            model = super().load(  # type: ignore[misc]
                 path,
                 env=env,
                 device=device,
@@ -254,6 +307,8 @@ class CONTHER(TD3):
                 force_reset=force_reset,
                 **kwargs,
             )
+            model.sb3_conther_version = __version__
+            return model
         except ValueError as error:
             if env is None or "Observation spaces do not match" not in str(error):
                 raise

@@ -169,3 +169,16 @@ def test_a_run_whose_env_does_not_pickle_goes_on_without_checkpoints(tmp_path) -
         model.learn(200, callback=callback)
     assert model.num_timesteps == 200 and [row["epoch"] for row in callback.history] == [1, 2]
     assert list(checkpoints.iterdir()) == []  # no half-written epoch_0001.tmp left behind
+
+
+def test_a_budget_below_one_epoch_is_told_with_how_to_shorten_epochs() -> None:
+    train = DummyVecEnv([lambda: ContextWindowWrapper(Monitor(gym.make("UR3Reach-v0")), 2)])
+    with pytest.warns(UserWarning, match=r"300 env steps left, fewer than the 50 episodes of 50 steps.*episodes_per_epoch"):
+        _model(train).learn(300, callback=EpochEvalCallback(episodes_per_epoch=50, n_eval_episodes=1))
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        callback = EpochEvalCallback(episodes_per_epoch=2, n_eval_episodes=1)
+        _model(train).learn(100, callback=callback)  # two episodes of 50 steps: one epoch, no warning
+    assert len(callback.history) == 1

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import pathlib
+import re
 import subprocess
 import sys
+import warnings
 from typing import Any
 
 import numpy as np
@@ -313,3 +316,61 @@ def train_point_mass(k: int) -> float:
     )
     model.learn(10_000)
     return final_step_success(model, k, episodes=30, seed=1000)
+
+
+# Messages on loading, and the version a zip records
+
+
+def test_loading_without_env_says_to_pass_one(tmp_path: pathlib.Path) -> None:
+    model = make_model(3)
+    model.save(tmp_path / "model.zip")
+    with pytest.raises(ValueError, match=r"needs its env to compute rewards: pass env=.*custom_objects"):
+        CONTHER.load(tmp_path / "model.zip")
+    # As the message says: predict-only, without the buffer.
+    kept = CONTHER.load(tmp_path / "model.zip", custom_objects={"replay_buffer_class": None, "replay_buffer_kwargs": {}})
+    obs = window_batch(make_env(3), 4)
+    np.testing.assert_array_equal(kept.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0])
+
+
+def test_loading_another_algorithms_zip_names_it() -> None:
+    import gymnasium as gym
+
+    import conther_envs  # noqa: F401
+
+    env = ContextWindowWrapper(gym.make("UR3Reach-v0"), context_len=3)
+    with pytest.raises(ValueError, match=r"TransformerTQCPolicy, sb3_contrib\.TQC's policy.*sb3_contrib\.TQC\.load"):
+        CONTHER.load(ROOT / "tests" / "data" / "legacy" / "tqc_0.3.0_reach_k3.zip", env=env)
+
+
+def test_a_zip_records_the_version_and_another_versions_zip_says_which(tmp_path: pathlib.Path) -> None:
+    import zipfile
+
+    from sb3_conther import __version__
+
+    model = make_model(3)
+    model.save(tmp_path / "model.zip")
+    data = json.loads(zipfile.ZipFile(tmp_path / "model.zip").read("data"))
+    assert data["sb3_conther_version"] == __version__
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # this version's zip loads without a word
+        CONTHER.load(tmp_path / "model.zip", env=make_env(3))
+    # The same zip as another version would have written it.
+    data["sb3_conther_version"] = "0.9.1"
+    with zipfile.ZipFile(tmp_path / "model.zip") as source, zipfile.ZipFile(tmp_path / "other.zip", "w") as target:
+        for item in source.infolist():
+            target.writestr(item, json.dumps(data) if item.filename == "data" else source.read(item.filename))
+    with pytest.warns(UserWarning, match=rf"saved by sb3_conther 0\.9\.1; this is sb3_conther {re.escape(__version__)}"):
+        CONTHER.load(tmp_path / "other.zip", env=make_env(3))
+    with pytest.warns(UserWarning, match=r"saved by sb3_conther 0\.3\.0 or older \(no version recorded\)"):
+        CONTHER.load(
+            ROOT / "tests" / "data" / "legacy" / "conther_0.3.0_reach_k3.zip",
+            custom_objects={"replay_buffer_class": None, "replay_buffer_kwargs": {}},
+        )
+
+
+def test_importing_the_package_prints_nothing() -> None:
+    """gymnasium-robotics' notice about its Adroit tasks is held back; the import is silent."""
+    result = subprocess.run(
+        [sys.executable, "-c", "import conther_envs, sb3_conther, sb3_conther.zoo"], capture_output=True, text=True, cwd=ROOT
+    )
+    assert result.returncode == 0 and result.stderr == "" and result.stdout == "", result.stderr
