@@ -135,7 +135,8 @@ class CONTHER(TD3):
     ``sb3_conther.ContextHerReplayBuffer``, and whose target networks move as in Algorithm 1: one
     soft update per ``train`` call (per episode with ``train_freq=(1, "episode")``), after that
     call's gradient steps. Everything else (critic targets, target policy smoothing, delayed actor
-    updates) is TD3's. ``CONTHER(action_l2=0, actor_q="q1", target_update="delayed")`` is TD3.
+    updates) is TD3's. ``CONTHER(action_l2=0, actor_q="q1", target_update="delayed", tau=...)`` trains
+    exactly as ``TD3(tau=...)``: only CONTHER's default ``tau`` (0.05) differs from TD3's (0.005).
 
     Paper: https://arxiv.org/abs/2503.15895
 

@@ -253,13 +253,10 @@ class BatchedContextCritic(ContextCritic):
 
     The actor-loss passes (``all_q_forward``, ``q1_forward``) read the critic's parameters detached:
     the actor's gradient reaches the actions only, and no gradient of the critic's own parameters,
-    which TD3 would discard, is computed. With the first head layer split by input columns (no
-    gradient for the shared last-step and action columns in the critic loss), that is 10 % fewer
-    matmul FLOPs per CONTHER step than the per-critic layout (``benchmarks/update.py --compare-plain``).
-
-    Measured on 2 CPU cores at 1 thread, the stacked evaluation costs about what the per-critic one
-    does per FLOP (the layers are already large enough for the matmul kernels); it saves operator
-    calls, which weigh more with more threads, each call being a parallel region.
+    which TD3 would discard, is computed; and the first head layer is split by input columns, so the
+    critic loss computes no gradient for the shared last-step and action columns. Both save matmul
+    work, and one batched call per layer saves operator calls (``benchmarks/update.py --compare-plain``
+    measures the difference).
 
     Its arguments are ``ContextCritic``'s (the extractors must be ``ContextTransformerExtractor``, and the
     heads' activations without parameters); it takes the modules ``ContextCritic`` builds and stacks them.
@@ -407,7 +404,7 @@ class BatchedContextCritic(ContextCritic):
                     layer_bias = None if layer_bias is None else layer_bias.detach()
                 x = stacked_linear(x, layer_weight, layer_bias)
             elif type(layer) is nn.ReLU:
-                # In place: x is a fresh layer output that no backward reads (about 1 % of a step).
+                # In place: x is a fresh layer output that no backward reads.
                 x = x.relu_()
             else:
                 x = layer(x)
@@ -518,7 +515,7 @@ class ContextPolicyMixin(BasePolicy):
             check_replay_buffer_class(getattr(algorithm, "replay_buffer_class", None), observation_space)
         if optimizer_class is th.optim.Adam and not {"fused", "foreach"} & set(optimizer_kwargs or {}):
             # One fused kernel for all parameters instead of Adam's per-tensor Python loop: the same
-            # update to float rounding, about 9 % of a CONTHER gradient step saved on 2 CPU cores.
+            # update to float rounding, in fewer operator calls.
             optimizer_kwargs = {**(optimizer_kwargs or {}), "fused": True}
         return dict(
             features_extractor_class=ContextTransformerExtractor,
@@ -587,8 +584,8 @@ class TransformerTD3Policy(ContextPolicyMixin, TD3Policy):  # type: ignore[misc]
     :param batched_critics: Evaluate the critics' encoders and heads as stacked modules, one batched
         matmul per layer for all Q-values (``BatchedContextCritic``); False keeps one module per Q-value
         (``ContextCritic``). The same model from the same seed and the same updates to float rounding;
-        the batched one also reads the critic frozen in the actor loss, and its step is about 7 % shorter
-        (``benchmarks/update.py --compare-plain``, 1 thread).
+        the batched one also reads the critic frozen in the actor loss, and takes fewer operator calls
+        (``benchmarks/update.py --compare-plain`` times both).
     :param transformer: The transformer's settings by name, ``sb3_conther.TransformerSettings``' fields:
         ``d_model`` (64), ``n_heads`` (2), ``n_layers`` (1), ``ff_dim`` (128), ``gated`` (False),
         ``gate_bias`` (2.0), ``concat_last_step`` (True: v1; False: v0).

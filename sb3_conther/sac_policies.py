@@ -34,10 +34,8 @@ class TransformerSACPolicy(ContextPolicyMixin, SACPolicy):  # type: ignore[misc]
     (``use_sde=True``) is not supported. SAC's actor loss reads the critic through ``forward``; the
     critics then encode without gradients (``actor_reads``), which upstream's would compute and discard.
 
-    A windowed space needs ``replay_buffer_class=ContextHerReplayBuffer``. SB3's ``HerReplayBuffer``
-    cannot relabel windows, and SAC and TQC build the buffer with no hook that shows it to the policy,
-    so with them that mistake surfaces as torch's "Tensors must have same number of dimensions" at the
-    first sample; ``CONTHER`` refuses it when the model is built.
+    A windowed space needs ``replay_buffer_class=ContextHerReplayBuffer``: SB3's ``HerReplayBuffer``
+    cannot relabel windows, and the policy refuses it, with what to use, when the model is built.
 
     :param observation_space: Goal-env Dict space (from ``ContextWindowWrapper`` or not: a window of one).
     :param action_space: Action space.
