@@ -1,9 +1,14 @@
-# Every target sets up its own virtual environment from nothing (.venv), torch first:
-# `pip install torch==2.13.0` takes the CPU build; an open range would pull a CUDA build.
+# Every target sets up its own virtual environment from nothing (.venv), torch first. From PyPI,
+# `pip install torch==2.13.0` on Linux is the CUDA build (several GB with its CUDA libraries); for the
+# CPU-only build (about 1 GB less to download, no GPU), take it from PyTorch's CPU index:
+#   make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu
+# `make setup` says which build it installed and how much room torch and its libraries take.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 EXTRAS ?= tests,cluster
+TORCH ?= torch==2.13.0
+TORCH_INDEX ?=
 
 .PHONY: setup setup-fetch test test-slow lint type train reproduce compare relabel-fix dynamics-check diagnose bench pictures clean
 
@@ -13,9 +18,11 @@ $(BIN)/.installed: setup.cfg pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q --upgrade "setuptools>=77.0.3"
-	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q "$(TORCH)" $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(BIN)/pip install -q -e ".[$(EXTRAS)]"
 	$(BIN)/pip check
+	@$(BIN)/python -c "import torch; print('torch', torch.__version__, 'CUDA ' + torch.version.cuda if torch.version.cuda else 'CPU-only', 'build')"
+	@du -sch $(VENV)/lib/python*/site-packages/torch $(VENV)/lib/python*/site-packages/nvidia $(VENV)/lib/python*/site-packages/triton 2>/dev/null | tail -1 | sed 's/total/on disk: torch and its CUDA libraries (if any)/'
 	touch $@
 
 setup: $(BIN)/.installed
