@@ -73,7 +73,7 @@ dynamics-check: setup
 
 # How much of the motion the last step leaves unknown, per task and dynamics setting (docs/diagnose.md).
 diagnose: setup
-	$(BIN)/python -m conther_envs.diagnose --episodes 120 --epochs 30 --out docs/diagnose.md
+	$(BIN)/python -m conther_envs.diagnose --out docs/diagnose.md
 
 bench: setup
 	$(BIN)/python benchmarks/buffer.py

@@ -1,7 +1,7 @@
 """How much of the arm's motion the last step alone leaves unknown, per UR3 task and joint-dynamics setting.
 
-    python -m conther_envs.diagnose                     # all four tasks, three settings
-    python -m conther_envs.diagnose --tasks UR3Reach-v0 --episodes 60 --out docs/diagnose.md
+    python -m conther_envs.diagnose                     # all four tasks, three settings: docs/diagnose.md's table
+    python -m conther_envs.diagnose --tasks UR3Reach-v0 --episodes 60 --out /tmp/diagnose.md
 
 The paper's premise (CONTHER, section II) is that in joint-space control the current state shows the
 configuration but not the motion, so the last K steps carry information the current one lacks. Two
@@ -17,6 +17,8 @@ measures, for each task and setting:
   (1 - R^2). The gap between the two columns is what the window adds.
 
 The observation holds no joint velocities (the paper's choice), so what the window adds is motion.
+The defaults give docs/diagnose.md's table, in 106 s for its 12 rows on one core of a machine
+whose 1024^2 fp32 matmul ran at 73 GFLOP/s on one thread (two training runs on the other).
 """
 
 from __future__ import annotations
@@ -30,6 +32,9 @@ import numpy as np
 
 import conther_envs
 from conther_envs.ur3_env import UR3_JOINT_ACCELERATION, MujocoUR3Env
+
+#: The defaults: the settings of the table in the README and docs/diagnose.md.
+EPISODES, EPOCHS, CONTEXT_LEN = 120, 30, 6
 
 #: Label -> env kwargs of the settings compared by default.
 SETTINGS: dict[str, dict[str, Any]] = {
@@ -131,9 +136,13 @@ def diagnose(
     seed: int = 0,
 ) -> list[dict[str, Any]]:
     """One row per (task, setting): reversal error left, unexplained share from the last step and the window."""
+    from tqdm import tqdm  # SB3's progress bar dependency
+
     rows = []
-    for env_id in tasks:
-        for label, kwargs in settings.items():
+    pairs = [(env_id, label, kwargs) for env_id in tasks for label, kwargs in settings.items()]
+    with tqdm(pairs, desc="diagnose", unit="row", leave=False) as progress:
+        for env_id, label, kwargs in progress:
+            progress.set_postfix_str(f"{env_id}, {label}")
             last, window, displacement, episode = rollouts(env_id, kwargs, episodes, context_len, seed)
             train = episode < int(0.75 * episodes)  # held-out episodes, not held-out steps of seen episodes
             rows.append(
@@ -146,7 +155,7 @@ def diagnose(
                     "samples": len(displacement),
                 }
             )
-            print(_row(rows[-1], context_len), flush=True)
+            progress.write(_row(rows[-1], context_len))
     return rows
 
 
@@ -168,9 +177,9 @@ def table(rows: list[dict[str, Any]], context_len: int) -> str:
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=[task[0] for task in conther_envs.TASKS])
-    parser.add_argument("--episodes", type=int, default=200, help="random rollouts per task and setting (1/4 held out)")
-    parser.add_argument("--context-len", type=int, default=6, help="K: the window holds K+1 steps")
-    parser.add_argument("--epochs", type=int, default=60, help="passes of the MLP over its training rows")
+    parser.add_argument("--episodes", type=int, default=EPISODES, help="random rollouts per task and setting (1/4 held out)")
+    parser.add_argument("--context-len", type=int, default=CONTEXT_LEN, help="K: the window holds K+1 steps")
+    parser.add_argument("--epochs", type=int, default=EPOCHS, help="passes of the MLP over its training rows")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="also write the table (markdown) to this file")
     args = parser.parse_args(argv)

@@ -132,3 +132,21 @@ def test_check_env_with_real_arm_dynamics(env_id: str, wrap: bool) -> None:
         env = ContextWindowWrapper(env, context_len=6)
     gym_check_env(env, skip_render_check=True)
     sb3_check_env(env, warn=True)
+
+
+def test_diagnoses_defaults_are_the_published_tables_settings() -> None:
+    """`python -m conther_envs.diagnose` with its defaults gives docs/diagnose.md's numbers (one row, checked)."""
+    import re
+    from pathlib import Path
+
+    from conther_envs import diagnose
+
+    setting = {"ideal servo (0.1.0)": diagnose.SETTINGS["ideal servo (0.1.0)"]}
+    (row,) = diagnose.diagnose(["UR3Reach-v0"], setting, diagnose.EPISODES, diagnose.CONTEXT_LEN, diagnose.EPOCHS)
+    published = (Path(__file__).resolve().parents[1] / "docs" / "diagnose.md").read_text()
+    line = next(line for line in published.splitlines() if line.startswith("| UR3Reach-v0 | ideal servo"))
+    *numbers, samples = (float(x) for x in re.findall(r"\| ([0-9.]+)(?= )", line))
+    assert samples == row["samples"]
+    assert numbers[0] == pytest.approx(row["reversal_left"], abs=0.005)
+    # An MLP fitted with Adam: other CPUs round differently, so to a hundredth.
+    assert numbers[1:] == pytest.approx([row["last_step"], row["window"]], abs=0.01)
