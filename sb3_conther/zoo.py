@@ -348,3 +348,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     command = args.pop(0)
     sys.argv = [f"zoo_plugin.py {command}", *args]
     commands[command]()
+
+
+if __name__ == "__main__":
+    # `python -m sb3_conther.zoo ...` runs this file as __main__: hand over to the imported module, whose
+    # classes are the ones pickled by name (the same as `python -m sb3_conther ...`).
+    import sb3_conther.zoo
+
+    sb3_conther.zoo.main()

@@ -238,3 +238,23 @@ def test_epoch_metrics_are_the_papers(tmp_path: Any) -> None:
     assert metrics["final_success_rate"] == pytest.approx(np.mean(finals))
     assert metrics["mean_reward"] == pytest.approx(np.mean(rewards))
     assert 0 < metrics["success_rate"] < 1  # a 0.5 m threshold makes some steps succeed, not all
+
+
+@pytest.mark.parametrize("launcher", [["-m", "sb3_conther"], ["-m", "sb3_conther.zoo"]])
+def test_the_zoo_command_trains_from_any_folder(tmp_path: Path, launcher: list[str]) -> None:
+    """`python -m sb3_conther train ...` (and the `sb3-conther-zoo` script, the same main) outside the checkout."""
+    callback = "callback:[{'sb3_conther.callbacks.EpochEvalCallback': dict(episodes_per_epoch=2, n_eval_episodes=1)}]"
+    command = [sys.executable, *launcher, "train", "--algo", "conther", "--env", "UR3Reach-v0"]
+    command += ["-conf", str(HYPERPARAMS / "conther_v1.yml"), "-n", "100", "-f", "logs", "--eval-freq", "-1", "--seed", "0"]
+    command += ["--hyperparams", "learning_starts:50", "gradient_steps:2", "batch_size:32", callback]
+    result = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, env=ENV, timeout=300)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    (model,) = (tmp_path / "logs").glob("conther/UR3Reach-v0_*/UR3Reach-v0.zip")
+    assert len(list(csv_rows(model.parent / "epochs.csv"))) == 1
+
+
+def csv_rows(path: Path) -> list[dict[str, str]]:
+    import csv
+
+    with open(path) as file:
+        return list(csv.DictReader(file))
