@@ -112,7 +112,15 @@ def _hex(array: np.ndarray) -> str:
 
 def fingerprint(name: str, models: Path | None = None) -> dict[str, Any]:
     """Train case ``name`` and return its fingerprint; with ``models``, also save the model and its actions there."""
-    th.set_num_threads(1)
+    threads = th.get_num_threads()
+    th.set_num_threads(1)  # the recorded numbers are one thread's
+    try:
+        return _fingerprint(name, models)
+    finally:
+        th.set_num_threads(threads)
+
+
+def _fingerprint(name: str, models: Path | None) -> dict[str, Any]:
     model = CASES[name]()
     model.learn(STEPS)
     obs = _observations(model)

@@ -442,10 +442,14 @@ def test_past_actions_save_and_load_in_a_fresh_process(tmp_path: Any) -> None:
     np.savez(tmp_path / "obs.npz", **obs)
     actions, _ = model.predict(obs, deterministic=True)
     assert not np.array_equal(actions[0], actions[1])
+    import torch as th
+
     script = f"""
 import numpy as np
+import torch as th
 from sb3_conther import CONTHER, ContextWindowWrapper
 from tests.counting_env import CountingGoalEnv
+th.set_num_threads({th.get_num_threads()})  # as in this process: the same reductions, the same rounding
 env = ContextWindowWrapper(CountingGoalEnv(), 3, past_actions=True)
 model = CONTHER.load({str(tmp_path / "model.zip")!r}, env=env, device="cpu")
 assert model.observation_space["observation"].shape == (4, 6)

@@ -137,6 +137,7 @@ from stable_baselines3 import SAC, TD3
 from sb3_conther import CONTHER
 from sb3_conther.wrappers import ContextWindowWrapper
 from tests.goal_envs import HiddenVelocityPointEnv
+th.set_num_threads({th.get_num_threads()})  # as in this process: the same reductions, the same rounding
 env = HiddenVelocityPointEnv() if {context_len!r} is None else ContextWindowWrapper(HiddenVelocityPointEnv(), {context_len!r})
 model = {ALGOS[algo].__name__}.load({str(tmp_path / "model.zip")!r}, env=env, device="cpu")
 assert type(model.policy).__name__ == {POLICIES[algo].__name__!r} and model.policy.layer_norm
