@@ -86,6 +86,18 @@ groups:
       - "action_l2:1.0"
       - "actor_q:'min'"
       - "target_update:'episode'"
+  # Seed 0 put the paper's loss with delayed targets first among the eight corners: LayerNorm there too.
+  - name: mlp_ln-paper-delayed
+    task: UR3Reach-v0
+    variants: [sb3_td3_her]
+    algo: conther
+    levels: {network: mlp_ln, actor_loss: paper, targets: delayed}
+    overrides:
+      - "policy:'ContextMlpPolicy'"
+      - "policy_kwargs:dict(net_arch=[256, 256, 256], layer_norm=True)"
+      - "action_l2:1.0"
+      - "actor_q:'min'"
+      - "target_update:'delayed'"
   # Frame stacking: the same MLP over the flattened K=6 window (CONTHER-v1's env wrapper and
   # ContextHerReplayBuffer, which relabels every goal of the window), the paper's loss, per-episode targets.
   - name: mlp_stack6-paper-episode
@@ -102,6 +114,7 @@ groups:
 contrasts:
   - [mlp_ln-td3-delayed, mlp-td3-delayed]
   - [mlp_ln-paper-episode, mlp-paper-episode]
+  - [mlp_ln-paper-delayed, mlp-paper-delayed]
   - [transformer-paper-episode, mlp_ln-paper-episode]
   - [mlp_stack6-paper-episode, mlp-paper-episode]
   - [conther_v1, transformer-paper-episode]

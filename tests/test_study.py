@@ -472,6 +472,6 @@ def test_the_decomposition_study_declares_the_full_factorial_and_reuses_the_reac
     assert reused == {"mlp-td3-delayed": "sb3_td3_her", "transformer-paper-episode": "td3_her", "conther_v1": "conther_v1"}
     for name in loaded.reused:
         assert loaded.group_results(name) == ROOT / "docs" / "results" / "reach" / "UR3Reach-v0"
-    # 8 factorial + 2 LayerNorm + 1 frame stack, each at seeds 0-2, first seed 0 everywhere.
+    # 8 factorial + 3 LayerNorm + 1 frame stack + CONTHER-v1, each at seeds 0-2, first seed 0 everywhere.
     keys = [cell.key for cell in loaded.cells()]
-    assert len(keys) == 12 * 3 and all(key.endswith("seed_0") for key in keys[:12])
+    assert len(keys) == 13 * 3 and all(key.endswith("seed_0") for key in keys[:13])
