@@ -5,7 +5,7 @@
 # The paper's protocol: an epoch is 50 episodes, each followed by 40 gradient steps
 # (train_freq [1, episode], gradient_steps 40), then 10 validation episodes (EpochEvalCallback).
 # n_timesteps = epochs x 50 episodes x episode length (50 steps; 100 for circle and spiral).
-# Settings the paper leaves open follow the HER baselines' Fetch protocol (FACTS.md):
+# Settings the paper leaves open follow the HER baselines' Fetch protocol (Andrychowicz et al. 2017; OpenAI baselines, her/experiment/config.py):
 # batch 256, Adam 1e-3, buffer 1e6, gamma 1 - 1/T per task (0.98 for 50 steps, 0.99 for 100),
 # polyak 0.95 (tau 0.05), noise 0.2. The targets move once per episode, after its 40 gradient steps,
 # as in the paper's Algorithm 1 (target_update: episode); --algo td3 drops that key and moves them

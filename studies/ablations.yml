@@ -1,4 +1,4 @@
-# Issue 12's ablations of CONTHER-v1 on UR3Reach-v0 with the default (real-arm) dynamics, paper
+# Ablations of CONTHER-v1 on UR3Reach-v0 with the default (real-arm) dynamics, paper
 # budget, seeds 0-2. Each group changes one setting of hyperparams/conther_v1.yml through rl_zoo3's
 # --hyperparams (a group's `overrides`); the unchanged CONTHER-v1 is studies/reach.yml's, whose
 # settings and seeds these share. Not run yet: python -m sb3_conther.study run studies/ablations.yml

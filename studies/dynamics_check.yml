@@ -1,4 +1,4 @@
-# Issue 10's learning check: CONTHER-v1 (K=6) against the same agent with a window of one (TD3+HER) on
+# A learning check: CONTHER-v1 (K=6) against the same agent with a window of one (TD3+HER) on
 # UR3Reach-v0 with the default real-arm dynamics; seed 0, 8 epochs.
 study: dynamics_check
 results: docs/results/dynamics_check

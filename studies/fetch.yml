@@ -1,4 +1,4 @@
-# The study of issue 12, part 3: an external task nobody here wrote, gymnasium-robotics' FetchReach-v4
+# The comparison, part 3: an external task nobody here wrote, gymnasium-robotics' FetchReach-v4
 # (whose models need mujoco < 3.12: `make setup-fetch`, then run the study with that venv's python):
 #
 #   .venv-fetch/bin/python -m sb3_conther.study run studies/fetch.yml

@@ -1,4 +1,4 @@
-# The study of issue 12, part 1: does the context help on point reaching with the real arm's joint
+# The comparison, part 1: does the context help on point reaching with the real arm's joint
 # dynamics (UR3Reach-v0 defaults: speedj-like ramps at 5 rad/s^2)? The paper's five variants plus what
 # an SB3 user would otherwise pick (SB3's TD3 + HerReplayBuffer, MultiInputPolicy [256]*3, TD3's loss),
 # at the paper's budget (25 epochs of 50 episodes, 40 gradient steps after each; 50 validation

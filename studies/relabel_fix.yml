@@ -1,4 +1,4 @@
-# Issue 9's check: the five variants after the relabelling fixes, on 0.1.0's ideal servo
+# A check: the five variants after the relabelling fixes, on 0.1.0's ideal servo
 # (max_joint_acceleration: null), so that only the fixes differ from the 0.1.0 table
 # (docs/compare_reach_seed0.md); seed 0, the paper's budget of 25 epochs.
 study: relabel_fix

@@ -1,4 +1,4 @@
-# Issue 13's learning check: TQC with the context policy (hyperparams/tqc_context.yml) against TQC + HER
+# A learning check: TQC with the context policy (hyperparams/tqc_context.yml) against TQC + HER
 # with MultiInputPolicy (hyperparams/sb3_tqc_her.yml), set alike in everything but the policy and the
 # buffer. UR3Reach-v0 (default dynamics) at the paper's budget; FetchReach-v4 at rl_zoo3's (20,000
 # steps of one gradient step each, read as 8 epochs of 50 episodes), which needs mujoco < 3.12:

@@ -1,4 +1,4 @@
-# The study of issue 12, part 2: the moving target whose path the history reveals (UR3Circle-v0 first,
+# The comparison, part 2: the moving target whose path the history reveals (UR3Circle-v0 first,
 # then UR3Sinusoid-v0 and UR3Spiral-v0), CONTHER-v1 against the same agent on a window of one
 # (TD3+HER), at the paper's budget of 20 epochs, seeds 0-2.
 study: trajectory

@@ -1,4 +1,4 @@
-"""HER on the four UR3 tasks: relabelled samples tell one story (issue: goal copies, per-step obstacle offsets)."""
+"""HER on the four UR3 tasks: relabelled samples tell one story (no goal copies, per-step obstacle offsets)."""
 
 from __future__ import annotations
 
