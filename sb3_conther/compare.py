@@ -182,7 +182,7 @@ class RunStopped(RuntimeError):
 
 
 def _wait(process: subprocess.Popen, should_stop: Callable[[], str | None] | None) -> int:
-    """Wait for ``process``; stop it (SIGTERM, then SIGKILL after 10 s) as soon as ``should_stop`` gives a reason."""
+    """Wait for ``process``; stop it (SIGTERM, then SIGKILL after 5 s) as soon as ``should_stop`` gives a reason."""
     while should_stop is not None:
         try:
             return process.wait(timeout=0.5)
@@ -191,7 +191,7 @@ def _wait(process: subprocess.Popen, should_stop: Callable[[], str | None] | Non
             if reason is not None:
                 process.terminate()
                 try:
-                    process.wait(timeout=10)
+                    process.wait(timeout=5)
                 except subprocess.TimeoutExpired:
                     process.kill()
                     process.wait()

@@ -70,6 +70,11 @@ STATES = ("waiting", "running", "complete", "failed")
 DEFAULT_HEARTBEAT, DEFAULT_GRACE_BEATS, DEFAULT_MAX_ATTEMPTS = 60.0, 5, 6
 
 
+def _clock() -> float:
+    """Seconds that also run while the machine is suspended (a suspended worker must find its deadline passed)."""
+    return time.clock_gettime(time.CLOCK_BOOTTIME) if hasattr(time, "CLOCK_BOOTTIME") else time.monotonic()
+
+
 def worker_name() -> str:
     """``host:pid``: who holds a run, as ``status`` shows it."""
     return f"{socket.gethostname()}:{os.getpid()}"
@@ -262,6 +267,19 @@ class RunQueue:
         with self.engine.begin() as connection:
             return int(connection.execute(stale.values(state=state, owner=None, note=note)).rowcount)
 
+    @staticmethod
+    def peek(url: str, study: str) -> dict[str, dict[str, Any]]:
+        """Every run's row, by key, without creating anything (``status`` before any ``run`` stores no settings)."""
+        engine = sa.create_engine(url)
+        try:
+            if not sa.inspect(engine).has_table(RUNS.name):
+                return {}
+            with engine.connect() as connection:
+                rows = connection.execute(sa.select(RUNS).where(RUNS.c.study == study)).mappings().all()
+            return {row["key"]: dict(row) for row in rows}
+        finally:
+            engine.dispose()
+
     def rows(self) -> dict[str, dict[str, Any]]:
         """Every run's row, by key."""
         with self.engine.connect() as connection:
@@ -289,13 +307,14 @@ class Heartbeat:
 
     def __init__(self, queue: RunQueue, claim: Claim) -> None:
         self.queue, self.claim = queue, claim
-        self.last_ok = time.monotonic()
+        self.last_ok = _clock()
         self._taken: str | None = None
         self._done = threading.Event()
         threading.Thread(target=self._loop, name=f"beat {claim.key}", daemon=True).start()
 
     def _loop(self) -> None:
-        while not self._done.wait(self.queue.heartbeat):
+        # Twice per heartbeat, so that one slow beat does not bring the deadline (grace - heartbeat) near.
+        while not self._done.wait(self.queue.heartbeat / 2):
             try:
                 beaten = self.queue.beat(self.claim)
             except Exception:  # the database cannot be reached: lost() tells when it has been too long
@@ -303,13 +322,13 @@ class Heartbeat:
             if not beaten:
                 self._taken = "its claim was taken (reaped after a gap in its beats)"
                 return
-            self.last_ok = time.monotonic()
+            self.last_ok = _clock()
 
     def lost(self) -> str | None:
         """Why the run must be given up, or None while it is still this worker's."""
         if self._taken is not None:
             return self._taken
-        silent = time.monotonic() - self.last_ok
+        silent = _clock() - self.last_ok
         if silent >= self.queue.grace - self.queue.heartbeat:
             return f"no beat got through to the database for {silent:.0f} s"
         return None

@@ -444,7 +444,10 @@ def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs
         print(f"[{study.name}] {claim.key}: stopped, {stopped}; nothing of it is written to the results", flush=True)
         return False
     except RuntimeError as error:
-        queue.fail(claim, str(error))
+        try:
+            queue.fail(claim, str(error))
+        except OperationalError:  # the database is out of reach: the run is reaped and tried again instead
+            pass
         print(f"[{study.name}] {claim.key}: failed: {error}", flush=True)
         return False
     finally:
@@ -858,7 +861,7 @@ def update_docs(study: Study, text: str, docs: Path) -> None:
 
 def status(study: Study, storage: str, runs: Path | None = None) -> str:
     """One line per run: its queue state (and who holds it), and for a run with a folder under ``runs``, its epochs done."""
-    rows = open_queue(study, storage).rows()
+    rows = RunQueue.peek(storage, study.name)
     lines = []
     complete = 0
     for cell in study.cells():

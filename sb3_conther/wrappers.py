@@ -104,12 +104,15 @@ class ContextWindowWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                     f"Box observation; {env} has {obs_space}. Pass past_actions=False."
                 )
             self._no_action = np.zeros(action_space.shape, obs_space.dtype)
+            # The bounds include 0, the "no action yet" of the first step, whatever the action space's bounds.
+            low = np.minimum(action_space.low, 0).astype(obs_space.dtype)
+            high = np.maximum(action_space.high, 0).astype(obs_space.dtype)
             space = spaces.Dict(
                 {
                     **space.spaces,
                     "observation": spaces.Box(
-                        low=np.concatenate([obs_space.low, action_space.low.astype(obs_space.dtype)]),
-                        high=np.concatenate([obs_space.high, action_space.high.astype(obs_space.dtype)]),
+                        low=np.concatenate([obs_space.low, low]),
+                        high=np.concatenate([obs_space.high, high]),
                         dtype=obs_space.dtype,  # type: ignore[arg-type]
                     ),
                 }

@@ -474,3 +474,19 @@ def test_bad_past_actions_are_refused_naming_the_option() -> None:
     with pytest.raises(ValueError, match=r"past_actions=True .* one-dimensional Box action space.*Pass past_actions=False"):
         ContextWindowWrapper(DiscreteGoalEnv(), context_len=3, past_actions=True)
     ContextWindowWrapper(DiscreteGoalEnv(), context_len=3)  # without the option, any action space
+
+
+def test_past_actions_observation_bounds_hold_the_padding_for_any_action_bounds() -> None:
+    from stable_baselines3.common.env_checker import check_env
+
+    class PositiveActionsEnv(CountingGoalEnv):
+        def __init__(self) -> None:
+            super().__init__()
+            self.action_space = spaces.Box(0.1, 1.0, (2,), np.float32)
+
+    env = ContextWindowWrapper(PositiveActionsEnv(), context_len=2, past_actions=True)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)  # the zeros of "no action yet" lie inside
+    np.testing.assert_array_equal(env.observation_space["observation"].high[-1, 4:], [1.0, 1.0])
+    with pytest.warns(UserWarning):  # SB3's note on the windows' shape, nothing about bounds
+        check_env(env)

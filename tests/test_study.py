@@ -475,3 +475,28 @@ def test_the_decomposition_study_declares_the_full_factorial_and_reuses_the_reac
     # 8 factorial + 3 LayerNorm + 1 frame stack + CONTHER-v1, each at seeds 0-2, first seed 0 everywhere.
     keys = [cell.key for cell in loaded.cells()]
     assert len(keys) == 13 * 3 and all(key.endswith("seed_0") for key in keys[:13])
+
+
+def test_status_before_any_run_stores_nothing_and_live_beats_keep_the_run(tmp_path: Path) -> None:
+    spec = write_study(tmp_path, "peek", [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [0]}], 2)
+    loaded = study.Study.load(spec)
+    storage = study.default_storage(loaded, tmp_path / "runs")
+    assert study.status(loaded, storage).splitlines()[0] == "UR3Reach-v0/conther_v1/seed_0: not queued"
+    # status stored no settings: the first run's own are taken.
+    queue = study.open_queue(loaded, storage, heartbeat=0.2, grace=0.4)
+    assert (queue.heartbeat, queue.grace) == (0.2, 0.4)
+    study.enqueue(loaded, queue)
+    claim = queue.claim("w:1")
+    assert claim is not None
+    # At the smallest grace allowed (two heartbeats) a live worker keeps its run: never lost while it beats.
+    from sb3_conther.run_queue import Heartbeat
+
+    beats = Heartbeat(queue, claim)
+    try:
+        deadline = time.monotonic() + 3
+        while time.monotonic() < deadline:
+            assert beats.lost() is None
+            time.sleep(0.02)
+    finally:
+        beats.stop()
+    assert queue.reap() == 0 and queue.rows()[claim.key]["state"] == "running"
