@@ -187,6 +187,10 @@ class Study:
             (variant,) = {cell.variant for cell in self.cells() if cell.group == group}
         return group, variant
 
+    def group_epochs(self, group: str) -> int:
+        """The epochs of a group's runs."""
+        return next(cell.epochs for cell in self.cells() if cell.group == group)
+
     def group_variants(self, group: str) -> list[str]:
         """The variants a group declares, in its order."""
         return list(dict.fromkeys(cell.variant for cell in self.cells() if cell.group == group))
@@ -668,11 +672,8 @@ def _cell_runs(study: Study, last: int) -> dict[str, tuple[dict[str, str], dict[
     cells: dict[str, tuple[dict[str, str], dict[str, np.ndarray], list[int]]] = {}
     for group in study.groups:
         name = str(group.get("name", group["task"]))
-        task = str(group["task"])
-        epochs = int(group.get("epochs", study.epochs) or compare.PAPER_EPOCHS.get(task, 20))
-        finished, _ = read_results(study.group_results(name), epochs)
-        (variant,) = group["variants"]
-        runs = finished.get(str(variant), {})
+        (variant,) = study.group_variants(name)
+        runs = read_results(study.group_results(name), study.group_epochs(name), [variant])[0].get(variant, {})
         metrics = [run_metrics(runs[seed], last) for seed in sorted(runs)]
         arrays = {key: np.array([m[key] for m in metrics]) for key in ("success", "final")}
         cells[name] = ({k: str(v) for k, v in group["levels"].items()}, arrays, sorted(runs))
@@ -762,8 +763,7 @@ def factorial_report(study: Study, last: int = 5) -> str:
 def _success_over_seeds(study: Study, item: str, last: int) -> np.ndarray:
     """The paper's metric of every finished seed of a contrast item's runs."""
     group, variant = study.contrast_runs(item)
-    epochs = next(cell.epochs for cell in study.cells() if cell.group == group)
-    runs = read_results(study.group_results(group), epochs, [variant])[0].get(variant, {})
+    runs = read_results(study.group_results(group), study.group_epochs(group), [variant])[0].get(variant, {})
     return np.array([run_metrics(runs[seed], last)["success"] for seed in sorted(runs)])
 
 
@@ -787,8 +787,7 @@ def plot_cells(study: Study, out: Path) -> Path | None:
     for group in study.groups:
         name = str(group.get("name", group["task"]))
         (variant,) = study.group_variants(name)
-        epochs = next(cell.epochs for cell in study.cells() if cell.group == name)
-        runs = read_results(study.group_results(name), epochs, [variant])[0].get(variant, {})
+        runs = read_results(study.group_results(name), study.group_epochs(name), [variant])[0].get(variant, {})
         if runs:
             curves[name] = [runs[seed] for seed in sorted(runs)]
     return plot_curves(study, curves, f"{study.name}: mean over seeds", out / "cells.png", bands=False)
