@@ -86,30 +86,33 @@ def test_two_run_commands_started_together_train_every_run_exactly_once(tmp_path
 
 
 def test_a_killed_workers_run_is_finished_by_the_other_from_its_checkpoint_once(tmp_path: Path, postgres: str) -> None:
-    spec = write_study(tmp_path, "pg_kill", [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [3]}], 3)
+    # Six epochs: the first worker is killed right after its first checkpoint, long before its run could end
+    # (with three, a fast machine's training could finish in the moment between the checkpoint and the kill).
+    spec = write_study(tmp_path, "pg_kill", [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [3]}], 6)
     runs = tmp_path / "runs"
     loaded = study.Study.load(spec)
     assert study.enqueue(loaded, study.open_queue(loaded, postgres, heartbeat=1, grace=4)) == ["UR3Reach-v0/conther_v1/seed_3"]
     run = runs / "pg_kill" / "UR3Reach-v0" / "conther_v1" / "seed_3"
     first = worker(spec, runs, postgres)
-    wait_for(lambda: (run / "checkpoints" / "epoch_0001").is_dir() or first.poll() is not None, "a first checkpoint")
-    assert first.poll() is None, "the first worker ended before it was killed"
+    wait_for(lambda: queue_rows(spec, postgres)["UR3Reach-v0/conther_v1/seed_3"][0] == "running", "the first claim")
     second = worker(spec, runs, postgres)  # nothing waits: it watches the running run
+    wait_for(lambda: (run / "checkpoints" / "epoch_0001").is_dir() or first.poll() is not None, "a first checkpoint")
     training = children(first.pid)
-    assert training, "no training process under the first worker"
     os.kill(first.pid, signal.SIGKILL)
-    first.wait()
+    assert first.wait() == -signal.SIGKILL, "the first worker ended before it was killed"
+    assert training, "no training process under the first worker"
     wait_for(lambda: not any(Path(f"/proc/{pid}").exists() for pid in training), "the orphaned training process to exit", 30)
     out = second.communicate(timeout=900)[0]
     assert second.returncode == 0, out[-3000:]
     assert "1 runs finished" in out
     log = (run / "train.log").read_text()
     resumed = re.findall(r"sb3_conther: resuming from the end of epoch (\d+)", log)
-    assert len(resumed) <= 1 and set(resumed) <= {"1", "2"}, log[-3000:]  # from the checkpoint, once
+    assert len(resumed) == 1 and resumed[0] in {"1", "2", "3"}, log[-3000:]  # from a checkpoint, once
     assert len(zoo_runs(run)) == 2  # the killed process and the second worker's, no third
     assert queue_rows(spec, postgres) == {"UR3Reach-v0/conther_v1/seed_3": ("complete", 2)}
     rows = list(csv.DictReader(open(tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_3.csv")))
-    assert [row["epoch"] for row in rows] == ["1", "2", "3"] and [row["episodes"] for row in rows] == ["2", "4", "6"]
+    assert [row["epoch"] for row in rows] == [str(n) for n in range(1, 7)]
+    assert [row["episodes"] for row in rows] == [str(2 * n) for n in range(1, 7)]
 
 
 ENQUEUE = """
