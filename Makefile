@@ -6,11 +6,11 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-EXTRAS ?= tests,cluster
+EXTRAS ?= tests,cluster,docs
 TORCH ?= torch==2.13.0
 TORCH_INDEX ?=
 
-.PHONY: setup setup-fetch test test-slow lint type train reproduce compare relabel-fix dynamics-check diagnose bench pictures clean
+.PHONY: setup setup-fetch test test-slow lint type docs train reproduce compare relabel-fix dynamics-check diagnose bench pictures clean
 
 # setuptools: torch 2.13 declares setuptools>=77.0.3 and a fresh CPython 3.11 venv has 65, which pip check
 # would report. pip check last: the ranges declared in setup.cfg fit together, every requirement is met.
@@ -44,6 +44,12 @@ lint: setup
 
 type: setup
 	$(BIN)/mypy sb3_conther envs
+
+# The API reference from the docstrings (docs/api), warnings as errors as in tests/test_docs.py:
+# build/docs/html/index.html. -E reads every page again: a build reusing the last one's pages would
+# not repeat their warnings, and would pass.
+docs: setup
+	$(BIN)/sphinx-build -E -W --keep-going -b html docs/api build/docs/html
 
 # The main job: CONTHER-v1 on UR3Reach-v0, the paper's protocol (epochs of 50 episodes, each
 # followed by 40 gradient steps; 10 validation episodes per epoch), one seed, with a progress bar.

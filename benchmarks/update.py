@@ -79,9 +79,16 @@ def fill(buffer: DictReplayBuffer, seed: int) -> None:
 
 def time_per_step(model: OffPolicyAlgorithm, steps: int, batch_size: int) -> float:
     """Seconds per gradient step over ``steps`` steps of ``model.train``."""
+    synchronize(model.device)
     start = time.perf_counter()
     model.train(gradient_steps=steps, batch_size=batch_size)
+    synchronize(model.device)  # a GPU runs the queued kernels after train() returns
     return (time.perf_counter() - start) / steps
+
+
+def synchronize(device: th.device | str) -> None:
+    if th.device(device).type == "cuda":
+        th.cuda.synchronize(device)
 
 
 def flops_per_step(model: OffPolicyAlgorithm, batch_size: int) -> float:
@@ -98,15 +105,17 @@ def flops_per_step(model: OffPolicyAlgorithm, batch_size: int) -> float:
     return counter.get_total_flops() / delay
 
 
-def matmul_throughput(size: int = 2048, repeats: int = 2) -> float:
-    """FLOP/s of ``repeats`` fp32 ``size`` x ``size`` matmuls, at the current thread count (best of them)."""
-    a, b = th.randn(size, size), th.randn(size, size)
-    out = th.empty(size, size)
+def matmul_throughput(size: int = 2048, repeats: int = 2, device: str = "cpu") -> float:
+    """FLOP/s of ``repeats`` fp32 ``size`` x ``size`` matmuls on ``device`` (a CPU: at the current thread count), best one."""
+    a, b = th.randn(size, size, device=device), th.randn(size, size, device=device)
+    out = th.empty(size, size, device=device)
     th.mm(a, b, out=out)  # warm-up: the library's first call sets up its buffers
     best = float("inf")
     for _ in range(repeats):
+        synchronize(device)
         start = time.perf_counter()
         th.mm(a, b, out=out)
+        synchronize(device)
         best = min(best, time.perf_counter() - start)
     return 2 * size**3 / best
 
@@ -119,6 +128,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=100, help="gradient steps per timed round")
     parser.add_argument("--rounds", type=int, default=5, help="timed rounds per model, alternating")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--device", default="cpu", help="SB3's device for every model, e.g. cuda (the matmul figure is then the GPU's)"
+    )
     parser.add_argument("--d-model", type=int, default=None, help="override the policy default")
     parser.add_argument("--n-heads", type=int, default=None)
     parser.add_argument("--n-layers", type=int, default=None)
@@ -147,7 +159,7 @@ def main() -> None:
     policy_kwargs: dict[str, Any] = {key: value for key, value in overrides.items() if value is not None}
     if args.gated:
         policy_kwargs["gated"] = True
-    common: dict[str, Any] = dict(buffer_size=20_000, replay_buffer_class=DictReplayBuffer, seed=0, device="cpu")
+    common: dict[str, Any] = dict(buffer_size=20_000, replay_buffer_class=DictReplayBuffer, seed=0, device=args.device)
     mlp = {"net_arch": [256, 256, 256]}  # the context policies' head default
     models: dict[str, OffPolicyAlgorithm] = {}
     #: Each model's baseline: its algorithm with MultiInputPolicy (the "x base" column).
@@ -189,11 +201,12 @@ def main() -> None:
     for _ in range(args.rounds):
         for name, model in models.items():
             times[name].append(time_per_step(model, args.steps, args.batch_size))
-        throughputs.append(matmul_throughput())
+        throughputs.append(matmul_throughput(device=args.device))
 
     settings = next(model.policy.settings for model in models.values() if hasattr(model.policy, "settings"))
     sizes = {key: getattr(settings, key) for key in ("d_model", "n_heads", "n_layers", "ff_dim")}
-    print(f"torch {th.__version__}, {th.get_num_threads()} threads, batch {args.batch_size}, K={args.context_len}, {sizes}")
+    where = th.cuda.get_device_name(args.device) if args.device.startswith("cuda") else f"{th.get_num_threads()} CPU threads"
+    print(f"torch {th.__version__}, {where}, batch {args.batch_size}, K={args.context_len}, {sizes}")
     throughput = float(np.median(throughputs))
     rounds = ", ".join(f"{t / 1e9:.1f}" for t in throughputs)
     print(f"matmul 2048x2048 fp32: median {throughput / 1e9:.1f} GFLOP/s ({rounds})")

@@ -33,7 +33,7 @@ import numpy as np
 import conther_envs
 from conther_envs.ur3_env import UR3_JOINT_ACCELERATION, MujocoUR3Env
 
-#: The defaults: the settings of the table in the README and docs/diagnose.md.
+#: The defaults: the settings of the published table (docs/diagnose.md).
 EPISODES, EPOCHS, CONTEXT_LEN = 120, 30, 6
 
 #: Label -> env kwargs of the settings compared by default.

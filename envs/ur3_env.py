@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import atexit
 import os
+import subprocess
 import sys
 import threading
 from importlib import resources
@@ -36,19 +37,40 @@ UR3_JOINT_ACCELERATION = 5.0
 _ROT6D_COLUMNS = np.array([0, 3, 6, 1, 4, 7])
 
 
+_OFFSCREEN_ADVICE = (
+    "Render offscreen instead: gym.make(..., render_mode='rgb_array') with MUJOCO_GL=egl (or osmesa) returns "
+    "frames as arrays (videos: rl_zoo3's record_video); or run under a virtual display, e.g. xvfb-run."
+)
+#: Opens GLFW (the library of MuJoCo's viewer) in a separate process: where the display is unreachable,
+#: the viewer's own attempt can end the Python process from C.
+_GLFW_PROBE = (
+    "import sys, glfw\nglfw.ERROR_REPORTING = False\n"
+    "if not glfw.init():\n    sys.exit(glfw.get_error()[1].decode(errors='replace') or 'glfw.init() failed')"
+)
+
+
 def _check_display() -> None:
     """
     Raise a RuntimeError unless a window can be opened (render_mode="human").
 
-    Without a display MuJoCo's viewer (GLFW) ends the Python process from inside C, with no
-    exception to catch; asking first turns that into an error that says what to do.
+    Without a display, or with one that cannot be opened, MuJoCo's viewer (GLFW) ends the Python
+    process from inside C, with no exception to catch; asking first (no display variable set, or a
+    GLFW start in a child process that fails) turns that into an error that says what to do.
     """
-    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    if not sys.platform.startswith("linux"):
+        return
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise RuntimeError(
             "render_mode='human' opens a window, but this machine has no display (neither DISPLAY nor "
-            "WAYLAND_DISPLAY is set). Render offscreen instead: gym.make(..., render_mode='rgb_array') with "
-            "MUJOCO_GL=egl (or osmesa) returns frames as arrays (videos: rl_zoo3's record_video); or run under "
-            "a virtual display, e.g. xvfb-run."
+            f"WAYLAND_DISPLAY is set). {_OFFSCREEN_ADVICE}"
+        )
+    probe = subprocess.run([sys.executable, "-c", _GLFW_PROBE], capture_output=True, text=True, timeout=120)
+    if probe.returncode != 0:
+        said = probe.stderr.strip().splitlines()[-1:] or [f"exit code {probe.returncode}"]  # GLFW's own words
+        display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+        raise RuntimeError(
+            f"render_mode='human' opens a window, but the display {display!r} cannot be opened ({said[0]}). "
+            + _OFFSCREEN_ADVICE
         )
 
 

@@ -43,40 +43,40 @@ ACTOR_TERMS = {"actor_penalty": "train/actor_l2", "actor_q": "train/actor_q"}
 
 class EpochEvalCallback(BaseCallback):
     """
-        The epoch protocol of CONTHER (section IV-B): an epoch is ``episodes_per_epoch`` training episodes
-        (each followed by the algorithm's own gradient steps, ``train_freq=(1, "episode")``), then
-        ``n_eval_episodes`` deterministic validation episodes.
+    The epoch protocol of CONTHER (section IV-B): an epoch is ``episodes_per_epoch`` training episodes
+    (each followed by the algorithm's own gradient steps, ``train_freq=(1, "episode")``), then
+    ``n_eval_episodes`` deterministic validation episodes.
 
-        Per epoch it logs, as one row of ``<log_path>/epochs.csv`` and through SB3's logger under
+    Per epoch it logs, as one row of ``<log_path>/epochs.csv`` and through SB3's logger under
     ``epoch/`` (so TensorBoard, progress.csv and stdout show them, dumped at each epoch's end):
 
-        - ``success_rate``: the share of validation *transitions* whose step is a success (the metric of
-          the paper's figures);
-        - ``final_success_rate``: the share of validation episodes successful at their last step;
-        - ``mean_reward``: the mean reward per validation step, and ``mean_episode_return``;
-        - ``actor_loss`` and ``critic_loss``: means over the epoch's gradient steps;
-        - logger only: ``actor_penalty`` (alpha * mean(mu(s)^2)) and ``actor_q`` (the Q term), the two
-          parts of CONTHER's actor loss, means over the epoch (absent for TD3, which logs neither).
+    - ``success_rate``: the share of validation *transitions* whose step is a success (the metric of
+      the paper's figures);
+    - ``final_success_rate``: the share of validation episodes successful at their last step;
+    - ``mean_reward``: the mean reward per validation step, and ``mean_episode_return``;
+    - ``actor_loss`` and ``critic_loss``: means over the epoch's gradient steps;
+    - logger only: ``actor_penalty`` (alpha * mean(mu(s)^2)) and ``actor_q`` (the Q term), the two
+      parts of CONTHER's actor loss, means over the epoch (absent for TD3, which logs neither).
 
-        The validation env is built from the training env's spec, with the same context window, so it
-        needs no YAML of its own.
+    The validation env is built from the training env's spec, with the same context window, so it
+    needs no YAML of its own.
 
-        With ``checkpoint_dir`` set, every epoch ends with a checkpoint there (:mod:`sb3_conther.checkpoint`:
-        networks, optimisers, replay buffer, envs, random states, this callback's state), written
-        atomically; a run started again with the same ``checkpoint_dir`` continues from the last whole
-        checkpoint and gives the epochs of an uninterrupted run. The checkpoints are deleted when the run
-        has spent its budget or is solved (``keep_checkpoints=False``); a run that stops any other way
-        (an exception, Ctrl-C under rl_zoo3, another callback) keeps them.
+    With ``checkpoint_dir`` set, every epoch ends with a checkpoint there (:mod:`sb3_conther.checkpoint`:
+    networks, optimisers, replay buffer, envs, random states, this callback's state), written
+    atomically; a run started again with the same ``checkpoint_dir`` continues from the last whole
+    checkpoint and gives the epochs of an uninterrupted run. The checkpoints are deleted when the run
+    has spent its budget or is solved (``keep_checkpoints=False``); a run that stops any other way
+    (an exception, Ctrl-C under rl_zoo3, another callback) keeps them.
 
-        :param episodes_per_epoch: Training episodes per epoch (50 in the paper).
-        :param n_eval_episodes: Validation episodes after each epoch (10 in the paper).
-        :param log_path: Folder of ``epochs.csv``; default: the logger's folder, else the current one.
-        :param eval_env: Validation env; None builds one from the training env.
-        :param checkpoint_dir: Folder of this run's epoch checkpoints; None saves none and resumes nothing.
-        :param keep_checkpoints: Keep the checkpoints after the run has ended normally.
-        :param stop_when_solved: Stop training once final-step success has been 1.0 for this many epochs
-            in a row (None: train to the budget).
-        :param verbose: 1 prints a line per epoch.
+    :param episodes_per_epoch: Training episodes per epoch (50 in the paper).
+    :param n_eval_episodes: Validation episodes after each epoch (10 in the paper).
+    :param log_path: Folder of ``epochs.csv``; default: the logger's folder, else the current one.
+    :param eval_env: Validation env; None builds one from the training env.
+    :param checkpoint_dir: Folder of this run's epoch checkpoints; None saves none and resumes nothing.
+    :param keep_checkpoints: Keep the checkpoints after the run has ended normally.
+    :param stop_when_solved: Stop training once final-step success has been 1.0 for this many epochs
+        in a row (None: train to the budget).
+    :param verbose: 1 prints a line per epoch.
     """
 
     def __init__(

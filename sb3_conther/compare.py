@@ -46,10 +46,12 @@ PANELS = (
 )
 #: The paper's protocol (section IV-B/C): epochs per task, 50 episodes an epoch, 10 validation episodes.
 PAPER_EPOCHS = {"UR3Reach-v0": 25, "UR3Sinusoid-v0": 20, "UR3Circle-v0": 20, "UR3Spiral-v0": 20}
-ROOT = Path(__file__).resolve().parent.parent
-ZOO_PLUGIN = ROOT / "zoo_plugin.py"
-#: The checkout's YAML files in an editable install, else ./hyperparams.
-HYPERPARAMS = ROOT / "hyperparams" if (ROOT / "hyperparams").is_dir() else Path("hyperparams")
+#: rl_zoo3's CLI with sb3_conther registered, from any folder (``python -m sb3_conther``, as zoo_plugin.py).
+ZOO_LAUNCHER = ("-m", "sb3_conther")
+#: The variants' YAML files and the study files, inside the package as rl_zoo3 ships its own (in a checkout,
+#: sb3_conther/hyperparams and sb3_conther/studies are links to the top-level folders).
+HYPERPARAMS = Path(__file__).resolve().parent / "hyperparams"
+STUDIES = Path(__file__).resolve().parent / "studies"
 
 
 def run_dir(out: Path, variant: str, seed: int) -> Path:
@@ -87,11 +89,9 @@ def zoo_command(args: argparse.Namespace, variant: str, seed: int, folder: Path,
         f"n_eval_episodes={args.eval_episodes}, checkpoint_dir={str(folder / 'checkpoints')!r}, "
         f"stop_when_solved={args.stop_when_solved})}}]"
     )
-    # zoo_plugin.py in a checkout; the same entry point without one.
-    launcher = [str(ZOO_PLUGIN)] if ZOO_PLUGIN.is_file() else ["-c", "from sb3_conther.zoo import main; main()"]
     command = [
         sys.executable,
-        *launcher,
+        *ZOO_LAUNCHER,
         "train",
         "--algo",
         args.algo,
@@ -145,8 +145,7 @@ def exit_with_parent() -> None:
 
 def video_command(args: argparse.Namespace, variant: str, seed: int, folder: Path) -> list[str]:
     """rl_zoo3's own record_video, through the plugin, on the run's final model: ``args.video`` steps, offscreen."""
-    launcher = [str(ZOO_PLUGIN)] if ZOO_PLUGIN.is_file() else ["-c", "from sb3_conther.zoo import main; main()"]
-    command = [sys.executable, *launcher, "record_video", "--algo", args.algo, "--env", args.env, "-f", str(folder)]
+    command = [sys.executable, *ZOO_LAUNCHER, "record_video", "--algo", args.algo, "--env", args.env, "-f", str(folder)]
     # --no-render: the recorder renders each frame itself; rl_zoo3's extra render() would double the cost.
     command += ["-n", str(args.video), "--seed", str(seed), "-o", str(video_dir(args.out, variant, seed)), "--no-render"]
     if args.env_kwargs:

@@ -82,6 +82,9 @@ STUDY_KEYS = {
 }
 GROUP_KEYS = {"name", "task", "variants", "seeds", "env_kwargs", "epochs", "algo", "overrides", "reuse", "levels"}
 DOCS_BEGIN, DOCS_END = "<!-- study {name}: begin (python -m sb3_conther.study report) -->", "<!-- study {name}: end -->"
+#: The README's results table: ``report studies/<name>.yml --readme README.md`` rewrites what is between.
+README_BEGIN = "<!-- table {name}: begin (python -m sb3_conther.study report studies/{name}.yml --readme README.md) -->"
+README_END = "<!-- table {name}: end -->"
 
 
 @dataclass(frozen=True)
@@ -129,9 +132,13 @@ class Study:
     @classmethod
     def load(cls, path: str | Path) -> Study:
         """Read and check a study file; every mistake is reported with what to change."""
-        path = Path(path)
+        path, root = Path(path), None
+        if not path.is_file() and path.parent == Path(".") and (compare.STUDIES / f"{path.stem}.yml").is_file():
+            # A study shipped in the package, by name (`study run reach`): its paths start at the current folder.
+            path, root = compare.STUDIES / f"{path.stem}.yml", Path.cwd()
         if not path.is_file():
-            raise FileNotFoundError(f"no study file {path}; the committed ones are in studies/*.yml")
+            names = sorted(p.stem for p in compare.STUDIES.glob("*.yml"))
+            raise FileNotFoundError(f"no study file {path}; give a path, or the name of one the package ships: {names}")
         spec = yaml.safe_load(path.read_text()) or {}
         if not isinstance(spec, dict):
             raise ValueError(f"{path}: a study file is a mapping with keys {sorted(STUDY_KEYS)}")
@@ -141,7 +148,8 @@ class Study:
         for key in ("study", "results", "groups"):
             if key not in spec:
                 raise ValueError(f"{path}: missing '{key}' (a study needs a name, a results folder and groups of runs)")
-        root = path.resolve().parent.parent  # studies/<file> -> the checkout; relative paths start there
+        if root is None:
+            root = path.resolve().parent.parent  # studies/<file> -> the checkout; relative paths start there
         hyperparams = Path(spec.get("hyperparams", compare.HYPERPARAMS))
         study = cls(
             name=str(spec["study"]),
@@ -847,15 +855,32 @@ def docs_block(study: Study, text: str, docs: Path) -> str:
 
 def update_docs(study: Study, text: str, docs: Path) -> None:
     """Replace (or append) the study's block in ``docs``."""
-    block = docs_block(study, text, docs)
-    content = docs.read_text() if docs.is_file() else ""
-    begin, end = DOCS_BEGIN.format(name=study.name), DOCS_END.format(name=study.name)
+    _replace_block(docs, DOCS_BEGIN.format(name=study.name), DOCS_END.format(name=study.name), docs_block(study, text, docs))
+
+
+def readme_table(study: Study, last: int = 5) -> str:
+    """The table of the study's first group alone (its header and rows), as the README shows it."""
+    group, (task, epochs) = next(iter({cell.group: (cell.task, cell.epochs) for cell in study.cells()}.items()))
+    table, _ = group_table(study, group, task, epochs, last)
+    return "\n".join(line for line in table.splitlines() if line.startswith("|"))
+
+
+def update_readme(study: Study, readme: Path) -> None:
+    """Rewrite the study's table block in ``readme``, which must already hold its markers."""
+    begin, end = README_BEGIN.format(name=study.name), README_END.format(name=study.name)
+    if begin not in readme.read_text():
+        raise SystemExit(f"{readme} has no line {begin!r}: put it, and {end!r} after it, where the table goes")
+    _replace_block(readme, begin, end, f"{begin}\n{readme_table(study)}\n{end}")
+
+
+def _replace_block(path: Path, begin: str, end: str, block: str) -> None:
+    content = path.read_text() if path.is_file() else ""
     if begin in content and end in content:
         head, rest = content.split(begin, 1)
         content = head + block + rest.split(end, 1)[1]
     else:
         content = content.rstrip("\n") + "\n\n" + block + "\n"
-    docs.write_text(content)
+    path.write_text(content)
 
 
 def status(study: Study, storage: str, runs: Path | None = None) -> str:
@@ -908,7 +933,9 @@ def check_tasks(study: Study) -> None:
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("command", choices=["run", "work", "status", "report"])
-    parser.add_argument("study", type=Path, help="a study file, e.g. studies/reach.yml")
+    parser.add_argument(
+        "study", type=Path, help="a study file, e.g. studies/reach.yml, or the name of one the package ships (reach)"
+    )
     parser.add_argument("--runs", type=Path, default=Path("runs/studies"), help="folder of the run folders and checkpoints")
     parser.add_argument("--storage", default=None, help="SQLAlchemy URL of the queue (default: sqlite in --runs)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="run: workers started here")
@@ -922,6 +949,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="seconds without a beat before a run goes to another worker (stored with the study; default 5 heartbeats)",
     )
     parser.add_argument("--docs", type=Path, default=None, help="report: also rewrite the study's block in this file")
+    parser.add_argument("--readme", type=Path, default=None, help="report: also rewrite the study's table in this file")
     parser.add_argument(
         "--only",
         nargs="+",
@@ -947,6 +975,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         text = report(study)
         if args.docs is not None:
             update_docs(study, text, args.docs)
+        if args.readme is not None:
+            update_readme(study, args.readme)
         print(text)
         return
     if args.command == "status":

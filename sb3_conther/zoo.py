@@ -19,6 +19,7 @@ import runpy
 import sys
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import optuna
@@ -27,7 +28,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 import sb3_conther
 from sb3_conther.buffers import ContextHerReplayBuffer
 from sb3_conther.callbacks import EpochEvalCallback
-from sb3_conther.compare import exit_with_parent
+from sb3_conther.compare import HYPERPARAMS, exit_with_parent
 from sb3_conther.conther import CONTHER
 from sb3_conther.wrappers import window_len_of
 
@@ -157,6 +158,32 @@ def _uses_context(hyperparams: dict[str, Any]) -> bool:
     )
 
 
+def packaged_config(config: str, algo: str) -> str:
+    """
+    rl_zoo3's ``-conf`` value, with the names of the package's own YAML files (``compare.HYPERPARAMS``) understood.
+
+    An existing file is taken as it is, and so is a Python module name; a bare ``name`` or ``name.yml``
+    that is no file here is the package's ``name.yml``. rl_zoo3's default, ``<rl_zoo3>/hyperparams/<algo>.yml``,
+    becomes the package's ``conther_v1.yml`` for ``--algo conther``.
+    """
+    import rl_zoo3
+
+    path = Path(config)
+    if path.is_file():
+        return config
+    zoo_root = Path(rl_zoo3.__file__).parent
+    if algo == "conther" and path in (zoo_root / "hyperparams/conther.yml", zoo_root.parent / "hyperparams/conther.yml"):
+        return str(HYPERPARAMS / "conther_v1.yml")
+    if path.parent == Path(".") and path.suffix in ("", ".yml", ".yaml"):
+        shipped = HYPERPARAMS / f"{path.stem}.yml"
+        if shipped.is_file():
+            return str(shipped)
+        if path.suffix:
+            names = sorted(p.stem for p in HYPERPARAMS.glob("*.yml"))
+            raise SystemExit(f"-conf {config}: no such file here, and the package ships none by that name; its files: {names}")
+    return config
+
+
 def _exp_manager_base() -> type:
     from rl_zoo3.exp_manager import ExperimentManager
 
@@ -176,8 +203,12 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
     - ``--storage/--study-name/--trial-id`` reloads such a trial with the YAML's own settings kept
       (``concat_last_step``, the buffer class) and the trial's window length on the env wrapper.
     - ``EpochEvalCallback`` writes next to the run's model, with resumable checkpoints per (env, seed).
+    - ``-conf conther_v1`` (or ``conther_v1.yml``) names one of the YAML files shipped in the package
+      when no such file is in the current folder; with no ``-conf``, ``--algo conther`` reads
+      ``conther_v1.yml`` (rl_zoo3 would look for ``conther.yml`` among its own).
     """
 
+    config: str
     env_wrapper: Callable | None
     env_kwargs: dict[str, Any]
     eval_env_kwargs: dict[str, Any]
@@ -187,6 +218,7 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
 
     # ------------------------------------------------------------------ YAML
     def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        self.config = packaged_config(self.config, self.algo)
         self._trial_nested = {}
         hyperparams, saved = super().read_hyperparameters()
         # rl_zoo3 merges a reloaded trial with dict.update (exp_manager.py:362): the trial's policy_kwargs

@@ -323,6 +323,17 @@ def test_human_render_without_a_display_raises_instead_of_ending_the_process() -
     assert "render_mode='rgb_array'" in result.stdout and "MUJOCO_GL=egl" in result.stdout
 
 
+def test_human_render_with_a_display_that_cannot_be_opened_raises() -> None:
+    # A display number no X server listens on: GLFW cannot connect, and the env says so instead of dying.
+    free = next(n for n in range(171, 300) if not Path(f"/tmp/.X11-unix/X{n}").exists())
+    env = {k: v for k, v in os.environ.items() if k != "WAYLAND_DISPLAY"} | {"DISPLAY": f":{free}"}
+    env.pop("MUJOCO_GL", None)
+    result = subprocess.run([sys.executable, "-c", _HUMAN_SCRIPT], env=env, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]  # the process survives
+    assert f"RuntimeError: render_mode='human' opens a window, but the display ':{free}' cannot be opened" in result.stdout
+    assert f"Failed to open display :{free}" in result.stdout and "render_mode='rgb_array'" in result.stdout
+
+
 @pytest.mark.skipif(shutil.which("Xvfb") is None, reason="Xvfb (Debian package xvfb) is not installed")
 def test_human_render_under_xvfb() -> None:
     display = ":97"

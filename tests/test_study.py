@@ -75,8 +75,11 @@ def test_study_file_mistakes_say_what_to_change(tmp_path: Path) -> None:
         with pytest.raises(ValueError, match=message.replace("[", r"\[").replace("]", r"\]")):
             study.Study.load(spec)
         spec = write_study(tmp_path, "s", [good], 2)
-    with pytest.raises(FileNotFoundError, match="studies/"):
+    with pytest.raises(FileNotFoundError, match=r"give a path, or the name of one the package ships: \[.*'reach'"):
         study.Study.load(tmp_path / "missing.yml")
+    # A shipped study by name: the package's file, with its results under the current folder.
+    by_name = study.Study.load("reach")
+    assert by_name.results == Path.cwd() / "docs" / "results" / "reach" and len(by_name.cells()) == 18
     # The same task twice is fine once the groups have names (e.g. two servos).
     spec = write_study(tmp_path, "s", [{**good, "name": "ideal", "env_kwargs": {"max_joint_acceleration": None}}, good], 2)
     cells = study.Study.load(spec).cells()
@@ -284,31 +287,18 @@ def test_a_dead_workers_run_is_resumed_by_another_once(tmp_path: Path) -> None:
 
 
 def test_committed_results_match_the_published_tables() -> None:
-    """docs/results.md holds each study's block as `study report` writes it from the committed CSVs."""
-    docs = ROOT / "docs" / "results.md"
-    text = docs.read_text()
-    checked = 0
-    for path in sorted((ROOT / "studies").glob("*.yml")):
-        loaded = study.Study.load(path)
-        begin = study.DOCS_BEGIN.format(name=loaded.name)
-        if begin not in text:
-            continue
-        published = begin + text.split(begin, 1)[1].split(study.DOCS_END.format(name=loaded.name), 1)[0]
-        if loaded.factors:
-            tables = study.factorial_report(loaded)
-        else:
-            tables = "\n\n".join(
-                study.group_table(loaded, group, task, epochs)[0]
-                for group, (task, epochs) in {c.group: (c.task, c.epochs) for c in loaded.cells()}.items()
-            )
-            if loaded.contrasts:
-                tables += "\n\n" + study.contrasts_section(loaded)
-        expected = study.docs_block(loaded, tables, docs).split(study.DOCS_END.format(name=loaded.name))[0]
-        # The tables (not the compute section, which depends on nothing recomputable) must be identical.
-        for table_line in [line for line in expected.splitlines() if line.startswith("|") or line.startswith("- ")]:
-            assert table_line in published, f"{loaded.name}: docs/results.md lacks {table_line!r}; run `study report --docs`"
-        checked += 1
-    assert checked >= 1, "docs/results.md publishes no study block"
+    """
+    docs/results.md's study blocks are, line for line, what `study report --docs` writes from the committed CSVs
+    (no line more, none missing, same order), and no study whose results hold CSVs lacks its block.
+
+    The checker, and the check of the prose around the blocks, are in tests/test_results_docs.py.
+    """
+    from tests.test_results_docs import block_problems
+
+    text = (ROOT / "docs" / "results.md").read_text()
+    assert study.DOCS_BEGIN.format(name="reach") in text, "docs/results.md publishes no reach block"
+    problems = block_problems(text)
+    assert not problems, "\n".join(problems)
 
 
 def test_sb3_td3_her_is_sb3_alone_on_the_same_protocol() -> None:

@@ -1,0 +1,43 @@
+"""The README as a user reads it: its quick start runs as written, and its results table is the recomputed one."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from sb3_conther import study
+
+ROOT = Path(__file__).resolve().parent.parent
+README = (ROOT / "README.md").read_text()
+
+
+def test_the_quick_start_runs_as_written(tmp_path: Path) -> None:
+    (snippet,) = re.findall(r"```python\n(.*?)```", README, flags=re.DOTALL)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(
+        [sys.executable, "-c", snippet], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (tmp_path / "conther_reach.zip").is_file()
+    action = result.stdout.strip().splitlines()[-1]  # the last print: one 6-joint action in [-1, 1]
+    values = [float(v) for v in action.strip("[]").split()]
+    assert len(values) == 6 and all(-1.0 <= v <= 1.0 for v in values), action
+
+
+def test_the_results_table_is_the_one_the_committed_csvs_give() -> None:
+    loaded = study.Study.load(ROOT / "studies" / "reach.yml")
+    begin, end = study.README_BEGIN.format(name="reach"), study.README_END.format(name="reach")
+    assert begin in README and end in README, "the README lost its results table's markers"
+    published = README.split(begin, 1)[1].split(end, 1)[0].strip()
+    assert published == study.readme_table(loaded), (
+        "run `python -m sb3_conther.study report studies/reach.yml --readme README.md`"
+    )
+
+
+def test_the_readme_names_nothing_a_user_cannot_see() -> None:
+    for word in ("FACTS.md", "DESIGN.md", "../shared", "issue #", "issues/"):
+        assert word not in README, word
+    assert len(README.splitlines()) <= 150
