@@ -71,6 +71,10 @@ class ContextWindowWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         Box action space only).
     """
 
+    #: Also the value of a wrapper pickled before the option existed (an epoch checkpoint of 0.3.0), so
+    #: that such a run resumes.
+    past_actions: bool = False
+
     def __init__(self, env: gym.Env, context_len: int = 6, past_actions: bool = False) -> None:
         # Recorded so that gymnasium can rebuild the wrapped env from its spec (env checker, pickling by spec).
         gym.utils.RecordConstructorArgs.__init__(self, context_len=context_len, past_actions=past_actions)

@@ -417,6 +417,22 @@ def test_wrapper_past_actions_follow_the_actions_taken_across_episodes() -> None
         assert terminated or truncated
 
 
+def test_a_wrapper_pickled_before_past_actions_existed_steps_as_before() -> None:
+    """An epoch checkpoint's envs from before the option (no ``past_actions`` in the state) resume without it."""
+    env = ContextWindowWrapper(CountingGoalEnv(lengths=(3,)), context_len=2)
+    reference = pickle.loads(pickle.dumps(env))
+    env.reset(seed=0)
+    reference.reset(seed=0)
+    state = env.__dict__.copy()
+    del state["past_actions"]  # what ContextWindowWrapper's instances held before the option
+    old = ContextWindowWrapper.__new__(ContextWindowWrapper)
+    old.__dict__.update(pickle.loads(pickle.dumps(state)))
+    action = np.array([0.5, -0.5], np.float32)
+    for first, second in zip(old.step(action)[:2], reference.step(action)[:2]):
+        np.testing.assert_equal(first, second)
+    assert old.observation_space["observation"].shape == (3, 4)
+
+
 def test_past_actions_save_and_load_in_a_fresh_process(tmp_path: Any) -> None:
     import subprocess
     import sys
