@@ -642,9 +642,10 @@ def test_one_changed_figure_names_the_claim_it_breaks() -> None:
     text = DOCS.read_text()
     old = "ahead of its window of one by +2.5, +6.8 and +2.8 points"
     assert text.count(old) == 1
-    problems = added_problems(text.replace(old, old.replace("+6.8", "+6.9")))
+    # +9.87: two decimals, a value no block holds (their points have one), so no block covers it by chance.
+    problems = added_problems(text.replace(old, old.replace("+6.8", "+9.87")))
     # The claim, then each figure its phrase no longer covers: the changed one and, not being in the block, its two
     # neighbours.
     assert problems[0].startswith("the prose should read 'ahead of its window of one by +2.5, +6.8 and +2.8 points")
     assert ["'+2.5'" in p for p in problems[1:]] == [True, False, False]
-    assert "'+6.9'" in problems[2] and "'+2.8'" in problems[3]
+    assert "'+9.87'" in problems[2] and "'+2.8'" in problems[3]
