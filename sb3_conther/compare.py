@@ -22,13 +22,14 @@ import csv
 import os
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
+
+from sb3_conther.data import HYPERPARAMS
 
 #: hyperparams/<key>.yml -> label in plots and tables, in the paper's order.
 VARIANTS = {
@@ -48,10 +49,6 @@ PANELS = (
 PAPER_EPOCHS = {"UR3Reach-v0": 25, "UR3Sinusoid-v0": 20, "UR3Circle-v0": 20, "UR3Spiral-v0": 20}
 #: rl_zoo3's CLI with sb3_conther registered, from any folder (``python -m sb3_conther``, as zoo_plugin.py).
 ZOO_LAUNCHER = ("-m", "sb3_conther")
-#: The variants' YAML files and the study files, inside the package as rl_zoo3 ships its own (in a checkout,
-#: sb3_conther/hyperparams and sb3_conther/studies are links to the top-level folders).
-HYPERPARAMS = Path(__file__).resolve().parent / "hyperparams"
-STUDIES = Path(__file__).resolve().parent / "studies"
 
 
 def run_dir(out: Path, variant: str, seed: int) -> Path:
@@ -121,26 +118,6 @@ def zoo_command(args: argparse.Namespace, variant: str, seed: int, folder: Path,
     if args.progress:
         command.append("--progress")
     return command
-
-
-def exit_with_parent() -> None:
-    """
-    In a training process started by a comparison or a study worker: exit as soon as that process has died.
-
-    Otherwise a killed comparison or worker would leave its run training while the queue hands the same run to
-    another worker, two processes writing one run folder. The parent's pid comes in
-    ``SB3_CONTHER_PARENT_PID``; without it this does nothing.
-    """
-    parent = os.environ.pop("SB3_CONTHER_PARENT_PID", None)  # popped: this process's own children are not watched
-    if not parent:
-        return
-
-    def watch() -> None:
-        while os.getppid() == int(parent):
-            time.sleep(1.0)
-        os._exit(70)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def video_command(args: argparse.Namespace, variant: str, seed: int, folder: Path) -> list[str]:
@@ -219,7 +196,7 @@ def run_one(
     folder.mkdir(parents=True, exist_ok=True)
     command = zoo_command(args, variant, seed, folder, n_timesteps)
     env = {**os.environ, "OMP_NUM_THREADS": str(args.threads), "MKL_NUM_THREADS": str(args.threads)}
-    # The run exits when this process dies (exit_with_parent): a killed comparison or
+    # The run exits when this process dies (zoo.exit_with_parent): a killed comparison or
     # study worker leaves no run training on its own, so whoever resumes it is the only one writing.
     env["SB3_CONTHER_PARENT_PID"] = str(os.getpid())
     if args.progress:  # one run in the foreground: its progress bar and epoch lines go to the terminal

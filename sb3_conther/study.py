@@ -22,7 +22,7 @@ into the results by a worker that no longer holds it. A worker that dies stops b
 is older than the grace period, the next worker to look puts the run back in its place in the queue,
 and whoever takes it continues from its last epoch checkpoint: with the run folders on a shared file
 system from any machine, else on the same one (elsewhere it starts again from epoch 1). The training
-process exits when its worker dies (:func:`sb3_conther.compare.exit_with_parent`), and is stopped when
+process exits when its worker dies (:func:`sb3_conther.zoo.exit_with_parent`), and is stopped when
 its worker loses the run or cannot reach the database for ``grace - heartbeat`` seconds.
 
 ``report`` reads the committed CSVs alone and writes, per group, the table (mean and 95 % percentile-
@@ -52,6 +52,7 @@ import yaml
 from sqlalchemy.exc import OperationalError
 
 from sb3_conther import compare
+from sb3_conther.data import HYPERPARAMS, STUDIES
 from sb3_conther.run_queue import Claim, Heartbeat, RunQueue, worker_name
 
 #: Variants beyond the paper's five, each with the algorithm it runs under.
@@ -116,7 +117,7 @@ class Study:
     epochs: int | None = None
     episodes_per_epoch: int = 50
     eval_episodes: int = 10
-    hyperparams: Path = compare.HYPERPARAMS
+    hyperparams: Path = HYPERPARAMS
     overrides: list[str] = field(default_factory=list)
     #: A factorial design: factor name -> its levels; each group names its ``levels`` (see :func:`factorial_report`).
     factors: dict[str, list[str]] = field(default_factory=dict)
@@ -133,11 +134,11 @@ class Study:
     def load(cls, path: str | Path) -> Study:
         """Read and check a study file; every mistake is reported with what to change."""
         path, root = Path(path), None
-        if not path.is_file() and path.parent == Path(".") and (compare.STUDIES / f"{path.stem}.yml").is_file():
+        if not path.is_file() and path.parent == Path(".") and (STUDIES / f"{path.stem}.yml").is_file():
             # A study shipped in the package, by name (`study run reach`): its paths start at the current folder.
-            path, root = compare.STUDIES / f"{path.stem}.yml", Path.cwd()
+            path, root = STUDIES / f"{path.stem}.yml", Path.cwd()
         if not path.is_file():
-            names = sorted(p.stem for p in compare.STUDIES.glob("*.yml"))
+            names = sorted(p.stem for p in STUDIES.glob("*.yml"))
             raise FileNotFoundError(f"no study file {path}; give a path, or the name of one the package ships: {names}")
         spec = yaml.safe_load(path.read_text()) or {}
         if not isinstance(spec, dict):
@@ -150,7 +151,7 @@ class Study:
                 raise ValueError(f"{path}: missing '{key}' (a study needs a name, a results folder and groups of runs)")
         if root is None:
             root = path.resolve().parent.parent  # studies/<file> -> the checkout; relative paths start there
-        hyperparams = Path(spec.get("hyperparams", compare.HYPERPARAMS))
+        hyperparams = Path(spec.get("hyperparams", HYPERPARAMS))
         study = cls(
             name=str(spec["study"]),
             results=Path(spec["results"]) if Path(spec["results"]).is_absolute() else root / spec["results"],

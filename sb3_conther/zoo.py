@@ -17,6 +17,8 @@ from __future__ import annotations
 import os
 import runpy
 import sys
+import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -26,10 +28,11 @@ import optuna
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 import sb3_conther
+from sb3_conther import zoo_patches
 from sb3_conther.buffers import ContextHerReplayBuffer
 from sb3_conther.callbacks import EpochEvalCallback
-from sb3_conther.compare import HYPERPARAMS, exit_with_parent
 from sb3_conther.conther import CONTHER
+from sb3_conther.data import HYPERPARAMS
 from sb3_conther.wrappers import window_len_of
 
 CONTEXT_LENS = (2, 4, 6, 8, 10)
@@ -47,9 +50,9 @@ NESTED_KEYS = ("policy_kwargs", "replay_buffer_kwargs")
 def register(command: str | None = None) -> None:
     """Make ``--algo conther`` and the context YAMLs work in rl_zoo3 for ``command`` (see :mod:`sb3_conther.zoo_patches`)."""
     import conther_envs  # noqa: F401  (registers the UR3 envs; --gym-packages conther_envs does the same)
-    from sb3_conther import zoo_patches
 
-    zoo_patches.install(command)
+    plugin = zoo_patches.Plugin(CONTHER, ContextExperimentManager, convert_context_params, TRANSFORMER_KEYS)
+    zoo_patches.install(plugin, command)
 
 
 # ---------------------------------------------------------------------------------------------- Optuna
@@ -160,7 +163,7 @@ def _uses_context(hyperparams: dict[str, Any]) -> bool:
 
 def packaged_config(config: str, algo: str) -> str:
     """
-    rl_zoo3's ``-conf`` value, with the names of the package's own YAML files (``compare.HYPERPARAMS``) understood.
+    rl_zoo3's ``-conf`` value, understanding the names of the YAML files shipped in :data:`sb3_conther.data.HYPERPARAMS`.
 
     An existing file is taken as it is, and so is a Python module name; a bare ``name`` or ``name.yml``
     that is no file here is the package's ``name.yml``. rl_zoo3's default, ``<rl_zoo3>/hyperparams/<algo>.yml``,
@@ -293,8 +296,6 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
         return self._windowed
 
     def objective(self, trial: optuna.Trial) -> float:
-        from sb3_conther import zoo_patches
-
         base = self._hyperparams
         if not _uses_context(base):
             return super().objective(trial)
@@ -364,6 +365,26 @@ def offscreen_gl() -> None:
     """
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def exit_with_parent() -> None:
+    """
+    In a training process started by a comparison or a study worker: exit as soon as that process has died.
+
+    Otherwise a killed comparison or worker would leave its run training while the queue hands the same run to
+    another worker, two processes writing one run folder. The parent's pid comes in
+    ``SB3_CONTHER_PARENT_PID``; without it this does nothing.
+    """
+    parent = os.environ.pop("SB3_CONTHER_PARENT_PID", None)  # popped: this process's own children are not watched
+    if not parent:
+        return
+
+    def watch() -> None:
+        while os.getppid() == int(parent):
+            time.sleep(1.0)
+        os._exit(70)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -53,17 +53,26 @@ class ContextSampler:
         return sampler(trial)
 
 
+@dataclass(frozen=True)
+class Plugin:
+    """What the patches put into rl_zoo3, from :func:`sb3_conther.zoo.register` (this module imports no sb3_conther)."""
+
+    algorithm: type
+    experiment_manager: type
+    #: A context trial's raw params -> the model's hyperparameters, and the keys that tell such a trial.
+    convert_trial: Callable[[dict[str, Any]], dict[str, Any]]
+    trial_keys: frozenset[str]
+
+
 class ContextConverter:
     """A ``HYPERPARAMS_CONVERTER`` entry: sb3_conther's conversion for a context trial's params, else rl_zoo3's."""
 
-    def __init__(self, fallback: Callable[[dict[str, Any]], dict[str, Any]]) -> None:
-        self.fallback = fallback
+    def __init__(self, fallback: Callable[[dict[str, Any]], dict[str, Any]], plugin: Plugin) -> None:
+        self.fallback, self.plugin = fallback, plugin
 
     def __call__(self, params: dict[str, Any]) -> dict[str, Any]:
-        from sb3_conther.zoo import TRANSFORMER_KEYS, convert_context_params
-
-        if TRANSFORMER_KEYS & set(params):
-            return convert_context_params(params)
+        if self.plugin.trial_keys & set(params):
+            return self.plugin.convert_trial(params)
         return self.fallback(params)
 
 
@@ -153,18 +162,14 @@ def _check_converter() -> None:
 
 
 # ---------------------------------------------------------------------------------------------- installs
-def _install_algos() -> None:
+def _install_algos(plugin: Plugin) -> None:
     import rl_zoo3.utils
 
-    from sb3_conther.conther import CONTHER
-
-    rl_zoo3.utils.ALGOS["conther"] = CONTHER
+    rl_zoo3.utils.ALGOS["conther"] = plugin.algorithm
 
 
-def _playing_class() -> type:
-    from sb3_conther.conther import CONTHER
-
-    class PlayingCONTHER(CONTHER):
+def _playing_class(algorithm: type) -> type:
+    class PlayingCONTHER(algorithm):  # type: ignore[misc,valid-type]
         """CONTHER as enjoy and record_video load it: a replay buffer of one row, as rl_zoo3 does for TD3."""
 
         @classmethod
@@ -175,7 +180,7 @@ def _playing_class() -> type:
     return PlayingCONTHER
 
 
-def _install_playing() -> None:
+def _install_playing(plugin: Plugin) -> None:
     """
     For ``enjoy`` and ``record_video`` only (after 'algos'): ``--algo conther`` loads with a buffer of one row.
 
@@ -186,18 +191,16 @@ def _install_playing() -> None:
     """
     import rl_zoo3.utils
 
-    rl_zoo3.utils.ALGOS["conther"] = _playing_class()
+    rl_zoo3.utils.ALGOS["conther"] = _playing_class(plugin.algorithm)
 
 
-def _install_experiment_manager() -> None:
+def _install_experiment_manager(plugin: Plugin) -> None:
     import rl_zoo3.train
 
-    from sb3_conther.zoo import ContextExperimentManager
-
-    rl_zoo3.train.ExperimentManager = ContextExperimentManager  # type: ignore[misc]
+    rl_zoo3.train.ExperimentManager = plugin.experiment_manager  # type: ignore[misc,assignment]
 
 
-def _install_sampler() -> None:
+def _install_sampler(plugin: Plugin) -> None:
     import rl_zoo3.hyperparams_opt as opt
 
     table: dict[str, Any] = opt.HYPERPARAMS_SAMPLER
@@ -207,14 +210,14 @@ def _install_sampler() -> None:
             table[algo] = ContextSampler(current)
 
 
-def _install_converter() -> None:
+def _install_converter(plugin: Plugin) -> None:
     import rl_zoo3.hyperparams_opt as opt
 
     table: dict[str, Any] = opt.HYPERPARAMS_CONVERTER
     for algo in CONTEXT_ALGOS:
         current = table.get(algo, table["td3"])
         if not isinstance(current, ContextConverter):
-            table[algo] = ContextConverter(current)
+            table[algo] = ContextConverter(current, plugin)
 
 
 @dataclass(frozen=True)
@@ -224,7 +227,7 @@ class ZooPatch:
     name: str
     replaces: str
     why: str
-    install: Callable[[], None]
+    install: Callable[[Plugin], None]
     check: Callable[[], None]
     #: The zoo_plugin.py commands it is for; empty: all of them.
     commands: tuple[str, ...] = ()
@@ -278,8 +281,8 @@ PATCHES: tuple[ZooPatch, ...] = (
 )
 
 
-def install(command: str | None = None) -> None:
+def install(plugin: Plugin, command: str | None = None) -> None:
     """Apply every patch for ``command`` (None: those for every command), in order (idempotent)."""
     for patch in PATCHES:
         if not patch.commands or command in patch.commands:
-            patch.install()
+            patch.install(plugin)

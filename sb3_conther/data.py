@@ -1,0 +1,12 @@
+"""The files shipped inside the package, as rl_zoo3 ships its own hyperparameters.
+
+In a checkout, ``sb3_conther/hyperparams`` and ``sb3_conther/studies`` are links to the top-level
+folders of the same names; in an installed wheel they are copies.
+"""
+
+from pathlib import Path
+
+#: The variants' YAML files: rl_zoo3 ``-conf`` files, one per variant, each with its tasks.
+HYPERPARAMS = Path(__file__).resolve().parent / "hyperparams"
+#: The study files (``python -m sb3_conther.study run <name>``).
+STUDIES = Path(__file__).resolve().parent / "studies"
