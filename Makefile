@@ -63,19 +63,19 @@ train: setup
 reproduce: setup
 	$(BIN)/python -m sb3_conther.compare --env UR3Reach-v0 --variants conther_v1 --seeds 0 --threads 1 --progress --out runs/reproduce
 
-# The paper's comparison: five variants x three seeds, as many runs at a time as cores.
+# The studies behind docs/results.md, each declared once in studies/*.yml; a study resumes where it
+# stopped, and `python -m sb3_conther.study report studies/<name>.yml` redraws its tables from the CSVs.
+# The paper's comparison: its five variants and SB3's TD3 + HER, three seeds, UR3Reach-v0.
 compare: setup
-	$(BIN)/python -m sb3_conther.compare --env UR3Reach-v0 --seeds 0 1 2 --out runs/compare
+	$(BIN)/python -m sb3_conther.study run studies/reach.yml
 
-# The five variants after the relabelling fix, seed 0, paper budget, on 0.1.0's ideal servo (so that
-# only the relabelling and target-update changes separate it from 0.1.0's table). Resumable.
+# The five variants after the relabelling fix, seed 0, paper budget, on 0.1.0's ideal servo.
 relabel-fix: setup
-	$(BIN)/python -m sb3_conther.compare --env UR3Reach-v0 --seeds 0 --variants conther_v1 td3_her conther_v0 td3_context td3 --env-kwargs max_joint_acceleration:None --out runs/relabel_fix_seed0
+	$(BIN)/python -m sb3_conther.study run studies/relabel_fix.yml
 
-# The dynamics' learning check: CONTHER-v1 (K=6) against the same agent with a window of one
-# (the TD3+HER variant), UR3Reach-v0 with the default real-arm dynamics, 8 epochs, seed 0.
+# CONTHER-v1 against its window of one, UR3Reach-v0's real-arm dynamics, 8 epochs, seed 0.
 dynamics-check: setup
-	$(BIN)/python -m sb3_conther.compare --env UR3Reach-v0 --variants conther_v1 td3_her --seeds 0 --epochs 8 --out runs/dynamics_check
+	$(BIN)/python -m sb3_conther.study run studies/dynamics_check.yml
 
 # How much of the motion the last step leaves unknown, per task and dynamics setting (docs/diagnose.md).
 diagnose: setup

@@ -16,7 +16,7 @@ leaves out everything that is not a matmul (elementwise work, sampling, Adam), s
 it; the distance to it is the overhead left.
 
     python benchmarks/update.py            # defaults: batch 256, 2 threads
-    python benchmarks/update.py --threads 1 --compare-plain
+    python benchmarks/update.py --threads 1
     python benchmarks/update.py --d-model 128 --n-layers 2
     python benchmarks/update.py --algos td3 sac tqc   # "x base": each context step over its algorithm's MLP step
     python benchmarks/update.py --algos sac tqc --compare-encoder-backward   # and the actor loss as before 0.3.0
@@ -137,9 +137,6 @@ def main() -> None:
     parser.add_argument("--ff-dim", type=int, default=None)
     parser.add_argument("--gated", action="store_true")
     parser.add_argument(
-        "--compare-plain", action="store_true", help="also time CONTHER with per-critic modules (batched_critics=False)"
-    )
-    parser.add_argument(
         "--compare-encoder-backward",
         action="store_true",
         help="also time SAC/TQC context with the actor loss's backward through the critics' encoders (as before 0.3.0)",
@@ -169,11 +166,6 @@ def main() -> None:
         models[td3_name] = TD3("MultiInputPolicy", env, policy_kwargs=mlp, **common)
         models[conther_name] = CONTHER("ContextTransformerPolicy", env, policy_kwargs=policy_kwargs, **common)
         base.update({td3_name: td3_name, conther_name: td3_name})
-        if args.compare_plain:
-            plain_kwargs = {**policy_kwargs, "batched_critics": False}
-            plain = CONTHER("ContextTransformerPolicy", env, policy_kwargs=plain_kwargs, **common)
-            models["CONTHER-v1, per-critic modules"] = plain
-            base["CONTHER-v1, per-critic modules"] = td3_name
     for algo, algo_class in (("sac", SAC), ("tqc", TQC)):
         if algo in args.algos:
             mlp_name, context_name = (

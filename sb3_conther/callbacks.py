@@ -21,6 +21,7 @@ from stable_baselines3.common.vec_env import (
     unwrap_vec_normalize,
 )
 
+from sb3_conther import legacy
 from sb3_conther.checkpoint import EnvsNotPicklable, latest_checkpoint, load_checkpoint, save_checkpoint
 from sb3_conther.wrappers import ContextWindowWrapper, window_len_of
 
@@ -164,9 +165,8 @@ class EpochEvalCallback(BaseCallback):
             buffer.set_env(train_env)
         self.model.set_env(train_env, force_reset=False)
         self.eval_env = eval_env
-        for name in self._STATE:
-            # A checkpoint of 0.2.0 has no _actor_terms: the epoch it ends in logs them from here on.
-            setattr(self, name, state.get(name, getattr(self, name)))
+        for name, value in legacy.callback_state(state, {name: getattr(self, name) for name in self._STATE}).items():
+            setattr(self, name, value)
         print(
             f"sb3_conther: resuming from the end of epoch {self.epoch} ({self.model.num_timesteps} steps), "
             f"checkpoint {folder}; delete {self.checkpoint_dir} to start afresh",

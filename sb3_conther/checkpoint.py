@@ -33,6 +33,8 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
+from sb3_conther import legacy
+
 MANIFEST = "manifest.json"
 #: Checkpoints kept: the newest, and one to fall back to if the newest turns out damaged.
 KEEP = 2
@@ -156,10 +158,8 @@ def _layers(env: VecEnv | None) -> list[Any] | None:
     return layers
 
 
-def _relink(layers: list[Any] | VecEnv | None) -> VecEnv | None:
-    """The env of :func:`_layers`' list (a checkpoint of 0.3.0 or older holds the env itself)."""
-    if not isinstance(layers, list):
-        return layers
+def _relink(layers: list[Any]) -> VecEnv | None:
+    """The env of :func:`_layers`' list."""
     for outer, inner in itertools.pairwise(layers):
         if isinstance(outer, VecNormalize):
             outer.set_venv(inner)  # its venv, and the running returns (zero at an epoch's end, an episode's end)
@@ -322,7 +322,8 @@ def load_checkpoint(folder: Path, model: OffPolicyAlgorithm) -> tuple[VecEnv, Ve
         assert model.replay_buffer is not None
         _restore_buffer(model.replay_buffer, pickle.load(file))
     with open(folder / "envs.pkl", "rb") as file:
-        envs = {name: _relink(layers) for name, layers in pickle.load(io.BytesIO(file.read())).items()}
+        saved = pickle.load(io.BytesIO(file.read())).items()
+        envs = {name: _relink(legacy.checkpoint_layers(layers)) for name, layers in saved}
     # The restored monitors write into this run's log files, as the envs this run made would have.
     restored, current = _log_writers(envs["train"]), _log_writers(model.get_env())
     for old, new in zip(restored, current, strict=False):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import io
 import pathlib
-import warnings
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -23,8 +22,9 @@ from stable_baselines3.td3 import TD3
 from stable_baselines3.td3.policies import MlpPolicy, MultiInputPolicy, TD3Policy
 from torch.nn import functional as F
 
+from sb3_conther import legacy
 from sb3_conther.mlp_policies import MLP_POLICY_ALIAS, MlpTD3Policy
-from sb3_conther.policies import POLICY_ALIAS, ContextCritic, TransformerTD3Policy
+from sb3_conther.policies import POLICY_ALIAS, TransformerTD3Policy
 from sb3_conther.version import __version__
 from sb3_conther.wrappers import window_len_of
 
@@ -64,36 +64,6 @@ def check_context_len(expected: spaces.Space, given: spaces.Space) -> None:
         )
 
 
-def check_goal_not_copied(saved: spaces.Space, given: spaces.Space) -> None:
-    """
-    Raise a ValueError that says why when a model's observation is the env's plus a copy of the goal.
-
-    sb3_conther 0.1.0's UR3 envs copied the desired goal into ``observation`` (the target at columns
-    60-62, the obstacles at 63-71); HER relabels ``desired_goal`` only, so that copy kept the old goal
-    in relabelled samples. Since 0.2.0 the observation is the robot's own state.
-
-    :param saved: The observation space the model was trained on.
-    :param given: The new environment's observation space.
-    """
-    if not (isinstance(saved, spaces.Dict) and isinstance(given, spaces.Dict)):
-        return
-    try:
-        saved_obs, given_obs = saved["observation"].shape, given["observation"].shape
-        goal = given["desired_goal"].shape
-    except KeyError:
-        return
-    if not (saved_obs and given_obs and goal) or saved_obs[:-1] != given_obs[:-1]:
-        return
-    if saved_obs[-1] - given_obs[-1] == goal[-1]:
-        raise ValueError(
-            f"The model's observation has {saved_obs[-1]} values per step and the env's {given_obs[-1]}: the "
-            f"{goal[-1]} more are a copy of the desired goal, which the UR3 envs of sb3_conther 0.1.0 put into the "
-            "observation. HER relabels desired_goal only, so that copy showed relabelled samples two goals; since "
-            "0.2.0 the observation holds the robot's state only and the goal is read from desired_goal. Such a "
-            "model cannot be used with the current envs: train it again."
-        )
-
-
 def check_saved_algorithm(data: dict[str, Any], loader: str) -> None:
     """
     Raise a ValueError that names the algorithm a zip was saved by when it is not a TD3 policy's.
@@ -110,19 +80,6 @@ def check_saved_algorithm(data: dict[str, Any], loader: str) -> None:
     raise ValueError(
         f"This zip holds a {policy.__name__}, {saved_by} policy, not a TD3 policy: {loader}.load cannot read it. "
         + (f"Load it with {owner}.load(path, env=...)." if owner else "Load it with the algorithm that saved it.")
-    )
-
-
-def check_saved_version(data: dict[str, Any]) -> None:
-    """Warn, naming both versions, when a zip was saved by another sb3_conther version (before 0.4.0 none is recorded)."""
-    saved = data.get("sb3_conther_version")
-    if saved == __version__:
-        return
-    what = f"sb3_conther {saved}" if saved else "sb3_conther 0.3.0 or older (no version recorded)"
-    warnings.warn(
-        f"This model was saved by {what}; this is sb3_conther {__version__}. Models of 0.2.0 and later "
-        "load here; CHANGELOG.md lists what changed between versions.",
-        stacklevel=3,
     )
 
 
@@ -289,7 +246,7 @@ class CONTHER(TD3):
             path.seek(0)
         if data is not None:
             check_saved_algorithm(data, cls.__name__)
-            check_saved_version(data)
+            legacy.check_saved_version(data)
             buffer = data.get("replay_buffer_class")
             if env is None and isinstance(buffer, type) and issubclass(buffer, HerReplayBuffer):
                 raise ValueError(
@@ -319,7 +276,7 @@ class CONTHER(TD3):
             data, _, _ = load_from_zip_file(path, device="cpu", custom_objects=custom_objects)
             if data is not None:
                 check_context_len(data["observation_space"], env.observation_space)
-                check_goal_not_copied(data["observation_space"], env.observation_space)
+                legacy.check_goal_not_copied(data["observation_space"], env.observation_space)
             raise
 
     def learn(
@@ -351,8 +308,8 @@ class CONTHER(TD3):
         """
         if self.actor_q == "q1":
             return self.critic.q1_forward(observations, actions)  # type: ignore[arg-type]
-        critic = self.critic
-        if isinstance(critic, ContextCritic):
+        critic: Any = self.critic
+        if hasattr(critic, "all_q_forward"):  # a ContextCritic, or any critic that reads its encoders frozen
             q_values = critic.all_q_forward(observations, actions)
         else:
             assert isinstance(critic, ContinuousCritic)

@@ -81,6 +81,10 @@ class MlpPolicyMixin(BasePolicy):
     _actor_trunk = "mu"
     _actor_trunk_has_output = True
 
+    def __init__(self, observation_space: Any, action_space: Any, lr_schedule: Any, layer_norm: bool = False, **kwargs: Any):
+        self._mlp_arguments(observation_space, layer_norm)
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)  # type: ignore[call-arg]
+
     def _mlp_arguments(self, observation_space: Any, layer_norm: bool) -> None:
         """Check the space and the algorithm's buffer, and record ``layer_norm`` (before ``nn.Module.__init__``)."""
         check_goal_space(observation_space, what=f"{type(self).__name__}'s observation space")
@@ -121,10 +125,6 @@ class MlpTD3Policy(MlpPolicyMixin, TD3MultiInputPolicy):
     :param kwargs: SB3's TD3 ``MultiInputPolicy`` arguments (``net_arch``, ``activation_fn``, ``n_critics``, ...).
     """
 
-    def __init__(self, observation_space: Any, action_space: Any, lr_schedule: Any, layer_norm: bool = False, **kwargs: Any):
-        self._mlp_arguments(observation_space, layer_norm)
-        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
-
 
 class MlpSACPolicy(MlpPolicyMixin, SACMultiInputPolicy):
     """
@@ -140,10 +140,6 @@ class MlpSACPolicy(MlpPolicyMixin, SACMultiInputPolicy):
     _actor_trunk = "latent_pi"
     _actor_trunk_has_output = False
 
-    def __init__(self, observation_space: Any, action_space: Any, lr_schedule: Any, layer_norm: bool = False, **kwargs: Any):
-        self._mlp_arguments(observation_space, layer_norm)
-        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
-
 
 class MlpTQCPolicy(MlpPolicyMixin, TQCMultiInputPolicy):
     """
@@ -158,10 +154,6 @@ class MlpTQCPolicy(MlpPolicyMixin, TQCMultiInputPolicy):
 
     _actor_trunk = "latent_pi"
     _actor_trunk_has_output = False
-
-    def __init__(self, observation_space: Any, action_space: Any, lr_schedule: Any, layer_norm: bool = False, **kwargs: Any):
-        self._mlp_arguments(observation_space, layer_norm)
-        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
 
 
 def register_mlp_policy_aliases() -> None:

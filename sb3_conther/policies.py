@@ -2,7 +2,7 @@
 Context Transformer policies: an actor and critics that each read the context window through TrXL-I.
 
 The parts that do not depend on the algorithm live here once: ``ContextCritic`` (one encoder per
-Q-network, TD3/SAC's twin Q-values or TQC's quantiles), its stacked form ``BatchedContextCritic`` and
+Q-network, TD3/SAC's twin Q-values or TQC's quantiles, evaluated as one stack) and
 ``ContextPolicyMixin`` (settings, checks, critic construction, saving). ``TransformerTD3Policy`` is the
 TD3 / CONTHER policy; the SAC and TQC ones are in ``sb3_conther.sac_policies``.
 """
@@ -10,7 +10,8 @@ TD3 / CONTHER policy; the SAC and TQC ones are in ``sb3_conther.sac_policies``.
 from __future__ import annotations
 
 import copy
-import re
+import functools
+import inspect
 import sys
 from typing import Any
 
@@ -23,12 +24,13 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 
+from sb3_conther import legacy
 from sb3_conther.buffers import check_replay_buffer_class
 from sb3_conther.torch_layers import (
     ContextTransformerExtractor,
     StackedLinear,
-    StackedTrXLIEncoder,
     TransformerSettings,
+    TrXLIEncoder,
     goal_tokens,
     stacked_linear,
 )
@@ -53,14 +55,36 @@ def actor_reads(actions: th.Tensor) -> bool:
     return actions.requires_grad
 
 
+def _stacked_like(layer: nn.Module, n_critics: int) -> nn.Module:
+    """A stack of ``n_critics`` copies of one head layer (parameters on the meta device when built there)."""
+    if isinstance(layer, nn.Linear):
+        return StackedLinear(n_critics, layer.in_features, layer.out_features, bias=layer.bias is not None)
+    if any(True for _ in layer.parameters()):
+        raise ValueError(f"ContextCritic takes head activations without parameters, got {layer}.")
+    return copy.deepcopy(layer)
+
+
 class ContextCritic(BaseModel):
     """
     Critics with one context encoder per Q-network (CONTHER, section II-C), for TD3, SAC and TQC.
 
-    Q_j reads the window through its own ``features_extractors[j]`` and its own head ``qf{j}``. The action
-    joins after the encoder, at the head's input: ``Q_j(s, a) = head_j(cat(encoder_j(s), a))``, so the
-    actor's gradient reaches ``a`` even when the encoders run under ``no_grad`` (``q1_forward``,
+    Q_j reads the window through its own encoder and its own head. The action joins after the
+    encoder, at the head's input: ``Q_j(s, a) = head_j(cat(encoder_j(s), a))``, so the actor's
+    gradient reaches ``a`` even when the encoders run under ``no_grad`` (``q1_forward``,
     ``all_q_forward``).
+
+    The critics are independent but evaluated together: Q_j's parameters are row j of stacked
+    tensors (``encoders.*``, one ``TrXLIEncoder`` of ``n_stack=n_critics``, and ``q_heads.*``, each of
+    shape (n_critics, ...)), one batched matmul per layer for all of them. Each row is initialised by
+    the draws a separate network makes: the policy builds one ``ContextTransformerExtractor`` per
+    critic, the heads are built one per critic by SB3's ``create_mlp``, and both are then stacked, so
+    the same seed gives the same critics as sb3_conther 0.2.0's one module per critic, whose state
+    dicts and optimizer states load here (``sb3_conther.legacy``).
+
+    The actor-loss passes (``all_q_forward``, ``q1_forward``) read the critic's parameters detached:
+    the actor's gradient reaches the actions only, and no gradient of the critic's own parameters,
+    which TD3 would discard, is computed; and the first head layer is split by input columns, so the
+    critic loss computes no gradient for the shared last-step and action columns.
 
     One class serves SB3's two critic interfaces, which differ in the head's width and in what
     ``forward`` returns: with ``n_quantiles=None`` it is ``ContinuousCritic``'s (TD3, SAC: one value per
@@ -68,15 +92,14 @@ class ContextCritic(BaseModel):
     (N quantiles per head, one (batch, n_critics, N) tensor, and ``quantiles_total``). It subclasses
     neither: both hold one features extractor for all heads, which a subclass would have to delete
     again; as sb3-contrib's own ``Critic(BaseModel)`` does, the heads are built here directly.
-    Modules are registered in ``ContinuousCritic``'s order (heads, then encoders), with its names
-    (``qf{j}``): state dicts and optimizer states saved by sb3_conther 0.1.0 load unchanged.
 
     :param observation_space: Observation space.
     :param action_space: Action space.
     :param net_arch: Hidden layer sizes of each Q head.
-    :param features_extractors: One features extractor per Q-network (``n_critics`` distinct modules).
+    :param features_extractors: One ``ContextTransformerExtractor`` per Q-network (``n_critics``
+        distinct modules, whose encoders' parameters are moved into the stack).
     :param features_dim: Output size of each features extractor.
-    :param activation_fn: Activation function of the heads.
+    :param activation_fn: Activation function of the heads (a module without parameters).
     :param normalize_images: Whether to divide image observations by 255.
     :param n_critics: Number of Q-networks.
     :param share_features_extractor: Must be False: each Q has its own encoder, none is the actor's.
@@ -105,6 +128,8 @@ class ContextCritic(BaseModel):
                 f"{type(self).__name__} needs one features extractor per critic: got {len(features_extractors)} "
                 f"for n_critics={n_critics}."
             )
+        if not all(isinstance(extractor, ContextTransformerExtractor) for extractor in features_extractors):
+            raise TypeError(f"{type(self).__name__} stacks ContextTransformerExtractor encoders, got {features_extractors}.")
         if n_quantiles is not None and n_quantiles < 1:
             raise ValueError(f"n_quantiles must be >= 1 (TQC's quantiles per critic) or None, got {n_quantiles}.")
         super().__init__(observation_space, action_space, normalize_images=normalize_images)
@@ -115,17 +140,23 @@ class ContextCritic(BaseModel):
         self.n_quantiles = n_quantiles
         # TQC's train() reads these two: all quantiles, and (through n_critics) how many it drops.
         self.quantiles_total = n_critics * (1 if n_quantiles is None else n_quantiles)
+        extractor: ContextTransformerExtractor = features_extractors[0]  # type: ignore[assignment]
+        self.concat_last_step = extractor.concat_last_step
+        # Each critic's head drawn after all the encoders, as 0.2.0's per-critic modules were.
         action_dim = get_action_dim(action_space)
-        self.q_networks: list[nn.Module] = []
-        for j in range(n_critics):
-            q_net = nn.Sequential(*create_mlp(features_dim + action_dim, n_quantiles or 1, net_arch, activation_fn))
-            self.add_module(f"qf{j}", q_net)
-            self.q_networks.append(q_net)
-        self.features_extractors = nn.ModuleList(features_extractors)
-        self._finish_layout()
-
-    def _finish_layout(self) -> None:
-        """Called at the end of ``__init__``: a subclass that changes how the critics are stored does it here."""
+        sizes = (features_dim + action_dim, n_quantiles or 1, net_arch, activation_fn)
+        heads = [nn.Sequential(*create_mlp(*sizes)) for _ in range(n_critics)]
+        # The stacks are built on the meta device (no memory, no random draws); the per-critic
+        # parameters are then moved in, row j from critic j.
+        with th.device("meta"):
+            self.encoders = TrXLIEncoder(extractor.token_dim, extractor.window_len, extractor.settings, n_critics)
+            self.q_heads = nn.Sequential(*(_stacked_like(layer, n_critics) for layer in heads[0]))
+        # Stacks of one joined, plain layers stacked.
+        encoders = [module.encoder.state_dict() for module in features_extractors]  # type: ignore[union-attr]
+        self.encoders.load_state_dict({name: th.cat([state[name] for state in encoders]) for name in encoders[0]}, assign=True)
+        layers = [head.state_dict() for head in heads]
+        self.q_heads.load_state_dict({name: th.stack([state[name] for state in layers]) for name in layers[0]}, assign=True)
+        self.register_load_state_dict_pre_hook(legacy.stack_critic_state_hook)
 
     def _preprocess(self, obs: PyTorchObs) -> PyTorchObs:
         return preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)
@@ -139,214 +170,6 @@ class ContextCritic(BaseModel):
 
     def _encoders_need_grad(self, actions: th.Tensor) -> bool:
         return th.is_grad_enabled() and not (self.detach_encoders_for_actor and actor_reads(actions))
-
-    def forward(self, obs: PyTorchObs, actions: th.Tensor) -> Any:
-        """
-        :param obs: Observation.
-        :param actions: Actions.
-        :return: One (batch, 1) tensor per critic, or with ``n_quantiles`` one (batch, n_critics, n_quantiles).
-        """
-        obs = self._preprocess(obs)
-        with th.set_grad_enabled(self._encoders_need_grad(actions)):
-            features = [extractor(obs) for extractor in self.features_extractors]
-        return self._outputs(
-            tuple(q_net(th.cat([feat, actions], dim=1)) for feat, q_net in zip(features, self.q_networks, strict=True))
-        )
-
-    def all_q_forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
-        """
-        Every Q-value with the encoders under ``no_grad``, for the actor loss (gradient flows through ``actions``).
-
-        :param obs: Observation.
-        :param actions: Actions, typically the actor's.
-        :return: One (batch, width) tensor per critic.
-        """
-        obs = self._preprocess(obs)
-        with th.no_grad():
-            features = [extractor(obs) for extractor in self.features_extractors]
-        return tuple(q_net(th.cat([feat, actions], dim=1)) for feat, q_net in zip(features, self.q_networks, strict=True))
-
-    def q1_forward(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
-        """
-        The first critic's value with its encoder under ``no_grad`` (TD3's actor loss).
-
-        :param obs: Observation.
-        :param actions: Actions, typically the actor's.
-        :return: Shape (batch, width).
-        """
-        with th.no_grad():
-            features = self.features_extractors[0](self._preprocess(obs))
-        return self.q_networks[0](th.cat([features, actions], dim=1))
-
-
-#: A per-critic key of ``ContextCritic``'s state: Q_j's encoder parameter or Q_j's head parameter.
-_PLAIN_CRITIC_KEY = re.compile(r"(?:features_extractors\.(\d+)\.encoder|qf(\d+))\.(.+)")
-_STACKED_CRITIC_KEY = re.compile(r"(encoders|q_heads)\.(.+)")
-
-
-def stack_critic_state(state: dict[str, Any], prefix: str = "") -> bool:
-    """
-    Turn ``ContextCritic``'s per-critic entries of ``state`` into ``BatchedContextCritic``'s stacked ones, in place.
-
-    ``features_extractors.{j}.encoder.NAME`` becomes row j of ``encoders.NAME`` and ``qf{j}.NAME`` row j
-    of ``q_heads.NAME``; other entries stay.
-
-    :param state: A state dict (the critic's, or one holding it under ``prefix``).
-    :param prefix: The critic's prefix in ``state`` (``"critic."`` in a policy's state dict).
-    :return: Whether any entry was converted.
-    """
-    rows: dict[str, dict[int, th.Tensor]] = {}
-    for key in [key for key in state if key.startswith(prefix)]:
-        match = _PLAIN_CRITIC_KEY.fullmatch(key[len(prefix) :])
-        if match is not None:
-            encoder_j, head_j, name = match.groups()
-            stacked = f"{prefix}encoders.{name}" if encoder_j is not None else f"{prefix}q_heads.{name}"
-            rows.setdefault(stacked, {})[int(encoder_j if encoder_j is not None else head_j)] = state.pop(key)
-    for stacked, by_critic in rows.items():
-        state[stacked] = th.stack([by_critic[j] for j in range(len(by_critic))])
-    return bool(rows)
-
-
-def plain_critic_key(stacked: str, j: int) -> str:
-    """
-    The ``ContextCritic`` name of critic j's row of a ``BatchedContextCritic`` parameter.
-
-    :param stacked: A stacked name, ``encoders.NAME`` or ``q_heads.NAME``.
-    :param j: Index of the critic.
-    :return: ``features_extractors.{j}.encoder.NAME`` or ``qf{j}.NAME``.
-    """
-    match = _STACKED_CRITIC_KEY.fullmatch(stacked)
-    if match is None:
-        raise KeyError(f"{stacked!r} is not a stacked critic parameter (encoders.* or q_heads.*).")
-    part, name = match.groups()
-    return f"features_extractors.{j}.encoder.{name}" if part == "encoders" else f"qf{j}.{name}"
-
-
-def unstack_critic_state(state: dict[str, Any], prefix: str = "") -> bool:
-    """
-    Turn ``BatchedContextCritic``'s stacked entries of ``state`` into ``ContextCritic``'s per-critic ones, in place.
-
-    The inverse of ``stack_critic_state``.
-
-    :param state: A state dict (the critic's, or one holding it under ``prefix``).
-    :param prefix: The critic's prefix in ``state``.
-    :return: Whether any entry was converted.
-    """
-    converted = False
-    for key in [key for key in state if key.startswith(prefix)]:
-        if _STACKED_CRITIC_KEY.fullmatch(key[len(prefix) :]) is not None:
-            for j, row in enumerate(state.pop(key).unbind(0)):
-                state[prefix + plain_critic_key(key[len(prefix) :], j)] = row.clone()
-            converted = True
-    return converted
-
-
-class BatchedContextCritic(ContextCritic):
-    """
-    ``ContextCritic`` with its ``n_critics`` encoders and heads evaluated together, one batched matmul per layer.
-
-    The critics stay independent: Q_j's parameters are row j of stacked tensors (``encoders.*`` and
-    ``q_heads.*``, each of shape (n_critics, ...); ``critic_parameters(j)``), initialised by the very
-    draws ``ContextCritic`` makes (the per-critic modules are built, then stacked), so that both layouts
-    give the same model from the same seed. A state dict of the per-critic layout loads into this one
-    (``stack_critic_state``), and so does the critic optimizer's state.
-
-    The actor-loss passes (``all_q_forward``, ``q1_forward``) read the critic's parameters detached:
-    the actor's gradient reaches the actions only, and no gradient of the critic's own parameters,
-    which TD3 would discard, is computed; and the first head layer is split by input columns, so the
-    critic loss computes no gradient for the shared last-step and action columns. Both save matmul
-    work, and one batched call per layer saves operator calls (``benchmarks/update.py --compare-plain``
-    measures the difference).
-
-    Its arguments are ``ContextCritic``'s (the extractors must be ``ContextTransformerExtractor``, and the
-    heads' activations without parameters); it takes the modules ``ContextCritic`` builds and stacks them.
-    """
-
-    def _finish_layout(self) -> None:
-        n_critics = self.n_critics
-        extractor = self.features_extractors[0]
-        if not isinstance(extractor, ContextTransformerExtractor):
-            raise TypeError(
-                f"BatchedContextCritic stacks ContextTransformerExtractor encoders, got {type(extractor)}; "
-                "pass batched_critics=False to the policy for other extractors."
-            )
-        self.concat_last_step = extractor.concat_last_step
-        # Stacked modules of the same sizes, on the meta device: no memory, no random draws; the
-        # per-critic parameters are then moved in (load_state_dict with assign=True).
-        head = self.q_networks[0]
-        assert isinstance(head, nn.Sequential)
-        with th.device("meta"):
-            encoders = StackedTrXLIEncoder.like(extractor.encoder, n_critics)
-            q_heads = nn.Sequential(*(self._stacked_like(layer, n_critics) for layer in head))
-        state = self.state_dict()
-        # The per-critic layout's parameter names and shapes, in its order: its optimizer states load too.
-        self._plain_parameters = [(name, param.shape) for name, param in self.named_parameters()]
-        for j in range(n_critics):
-            delattr(self, f"qf{j}")
-        del self.features_extractors, self.q_networks
-        self.encoders = encoders
-        self.q_heads = q_heads
-        stack_critic_state(state)
-        self.load_state_dict(state, assign=True)
-        self.register_load_state_dict_pre_hook(self._stack_plain_state)
-
-    @staticmethod
-    def _stacked_like(layer: nn.Module, n_critics: int) -> nn.Module:
-        if isinstance(layer, nn.Linear):
-            return StackedLinear(n_critics, layer.in_features, layer.out_features, bias=layer.bias is not None)
-        if any(True for _ in layer.parameters()):
-            raise ValueError(f"BatchedContextCritic takes head activations without parameters, got {layer}.")
-        return copy.deepcopy(layer)
-
-    @staticmethod
-    def _stack_plain_state(module: nn.Module, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
-        # load_state_dict pre-hook: checkpoints of the per-critic layout (all saved before batched_critics) load.
-        stack_critic_state(state_dict, prefix)
-
-    def load_plain_optimizer_state(self, optimizer: th.optim.Optimizer, state_dict: dict[str, Any]) -> dict[str, Any]:
-        """
-        Optimizer ``load_state_dict`` pre-hook: an optimizer state saved for the per-critic layout, stacked.
-
-        Per-parameter state tensors (Adam's moments) of the critics' rows are stacked as the parameters
-        are; other entries (Adam's step count) are taken from the first critic's, all critics' being equal.
-        A state of any other layout is returned as it is.
-
-        :param optimizer: The critic's optimizer (over ``self.parameters()``).
-        :param state_dict: The state to load.
-        :return: ``state_dict``, or its stacked conversion when it was saved for the per-critic layout.
-        """
-        groups = state_dict["param_groups"]
-        saved = [index for group in groups for index in group["params"]]
-        if len(groups) != 1 or len(saved) != len(self._plain_parameters):
-            return state_dict
-        # The layout shows in the moments' shapes (the stacked ones have a leading critic axis).
-        for index, (_, shape) in zip(saved, self._plain_parameters, strict=True):
-            for value in state_dict["state"].get(index, {}).values():
-                if isinstance(value, th.Tensor) and value.dim() > 0 and value.shape != shape:
-                    return state_dict
-        position = {name: index for (name, _), index in zip(self._plain_parameters, saved, strict=True)}
-        state: dict[int, dict[str, Any]] = {}
-        names = [name for name, _ in self.named_parameters()]
-        for new_index, name in enumerate(names):
-            rows = [state_dict["state"].get(position[plain_critic_key(name, j)]) for j in range(self.n_critics)]
-            if any(row is None for row in rows):
-                continue
-            state[new_index] = {
-                key: th.stack([row[key] for row in rows])  # type: ignore[index]
-                if isinstance(value, th.Tensor) and value.dim() > 0
-                else value
-                for key, value in rows[0].items()  # type: ignore[union-attr]
-            }
-        return {"state": state, "param_groups": [{**groups[0], "params": list(range(len(names)))}]}
-
-    def critic_parameters(self, j: int) -> dict[str, th.Tensor]:
-        """
-        Q_j's parameters, named as in ``ContextCritic``: views of row j of the stacked tensors.
-
-        :param j: Index of the critic.
-        :return: Parameter name (``features_extractors.{j}.encoder.*``, ``qf{j}.*``) to tensor.
-        """
-        return {plain_critic_key(name, j): param[j] for name, param in self.named_parameters()}
 
     def _encode(self, obs: PyTorchObs, critics: slice) -> tuple[th.Tensor, th.Tensor | None]:
         """
@@ -469,47 +292,61 @@ class ContextPolicyMixin(BasePolicy):
     gives every actor its own ``ContextTransformerExtractor`` with no change to the actor classes.
     Their critics are the part that differs (one extractor for all Q-networks upstream): this mixin,
     placed before the upstream policy in the bases, replaces ``make_critic`` with one that builds a
-    ``ContextCritic`` with an encoder per Q-network, and adds the settings to what is saved. The
-    upstream ``__init__`` signatures differ (gSDE, quantiles), so each concrete policy keeps its own
-    ``__init__`` and hands its context arguments to ``_context_arguments``.
+    ``ContextCritic`` with an encoder per Q-network, and adds the settings to what is saved. Its
+    ``__init__`` takes the context arguments and hands every argument the upstream ``__init__``
+    declares to it (gSDE's and TQC's quantiles included), so that no policy repeats the upstream signature.
+
+    :param observation_space: Goal-env Dict space (from ``ContextWindowWrapper`` or not: a window of one).
+    :param action_space: Action space.
+    :param lr_schedule: Learning rate schedule (could be constant).
+    :param net_arch: Hidden layer sizes of the heads, a list or ``dict(pi=[...], qf=[...])``; the paper's
+        heads have depth three, hence ``[256, 256, 256]`` by default.
+    :param optimizer_class: The optimizer to use, ``th.optim.Adam`` by default.
+    :param optimizer_kwargs: Additional keyword arguments, excluding the learning rate, for the optimizer.
+        With Adam and neither ``fused`` nor ``foreach`` given, ``fused=True`` is added.
+    :param share_features_extractor: Must be False: the actor and each Q have their own encoder.
+    :param kwargs: The upstream policy's other arguments (``activation_fn``, ``n_critics``, SAC's and
+        TQC's ``use_sde``, which must be False, TQC's ``n_quantiles``, ...), and the transformer's
+        settings by name, ``sb3_conther.TransformerSettings``' fields: ``d_model`` (64), ``n_heads`` (2),
+        ``n_layers`` (1), ``ff_dim`` (128), ``gated`` (False), ``gate_bias`` (2.0), ``concat_last_step``
+        (True: v1; False: v0). 0.3.0's ``batched_critics`` is accepted, ignored, with a DeprecationWarning.
     """
 
     settings: TransformerSettings
-    batched_critics: bool
     critic_kwargs: dict[str, Any]
 
-    def _context_arguments(
+    def __init__(
         self,
         observation_space: spaces.Space,
-        optimizer_class: type[th.optim.Optimizer],
-        optimizer_kwargs: dict[str, Any] | None,
-        share_features_extractor: bool,
-        batched_critics: bool,
-        transformer: dict[str, Any],
-    ) -> dict[str, Any]:
-        """
-        Check the context arguments, record them, and return the upstream policy's keyword arguments they set.
-
-        Runs before ``nn.Module.__init__`` (plain attributes only).
-
-        :param observation_space: The policy's observation space (a goal-env Dict, windowed or not).
-        :param optimizer_class: The optimizer class.
-        :param optimizer_kwargs: The optimizer's keyword arguments.
-        :param share_features_extractor: Must be False.
-        :param batched_critics: Stack the critics (``BatchedContextCritic``) or not (``ContextCritic``).
-        :param transformer: The transformer settings by name (``TransformerSettings``' fields).
-        :return: ``features_extractor_class``, ``features_extractor_kwargs``, ``optimizer_kwargs``,
-            ``share_features_extractor`` for the upstream ``__init__``.
-        """
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        share_features_extractor: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        # Runs before nn.Module.__init__: plain attributes only.
         name = type(self).__name__
+        mro = type(self).__mro__
+        upstream = next(base for base in mro[mro.index(ContextPolicyMixin) + 1 :] if "__init__" in vars(base))
+        fixed = {"features_extractor_class", "features_extractor_kwargs"}
+        accepted = set(inspect.signature(vars(upstream)["__init__"]).parameters) - fixed
+        transformer = {key: kwargs.pop(key) for key in list(kwargs) if key not in accepted}
+        if kwargs.get("use_sde", False):
+            raise ValueError(
+                f"{name} does not support gSDE: its exploration noise is a function of the actor's latent features, "
+                "and nobody has checked it with an encoder that reads a window. Pass use_sde=False (the default; "
+                "with RL Zoo, drop use_sde from the hyperparameters)."
+            )
         check_goal_space(observation_space, what=f"{name}'s observation space")
         if share_features_extractor:
             raise ValueError(
                 f"{name} does not share encoders: the actor and each critic have their own "
                 "(CONTHER, section II-C); pass share_features_extractor=False."
             )
+        legacy.drop_batched_critics(transformer, name)
         self.settings = TransformerSettings.from_kwargs(transformer, what=name)
-        self.batched_critics = batched_critics
         algorithm = _algorithm_being_set_up()
         if algorithm is not None:
             check_replay_buffer_class(getattr(algorithm, "replay_buffer_class", None), observation_space)
@@ -517,11 +354,17 @@ class ContextPolicyMixin(BasePolicy):
             # One fused kernel for all parameters instead of Adam's per-tensor Python loop: the same
             # update to float rounding, in fewer operator calls.
             optimizer_kwargs = {**(optimizer_kwargs or {}), "fused": True}
-        return dict(
+        super().__init__(  # type: ignore[call-arg]  # the upstream policy's, next in the bases
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=[256, 256, 256] if net_arch is None else net_arch,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
             features_extractor_class=ContextTransformerExtractor,
             features_extractor_kwargs=dict(settings=self.settings),
-            optimizer_kwargs=optimizer_kwargs,
             share_features_extractor=False,
+            **kwargs,
         )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -529,30 +372,30 @@ class ContextPolicyMixin(BasePolicy):
         # The extractor is fixed; its settings are recorded as the policy's own (flat) arguments.
         data.pop("features_extractor_class", None)
         data.pop("features_extractor_kwargs", None)
-        data.update(self.settings.as_kwargs(), batched_critics=self.batched_critics)
+        data.update(self.settings.as_kwargs())
         return data
 
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)  # type: ignore[misc]  # the upstream policy's, next in the bases
-        critic = self.critic  # type: ignore[has-type]
-        if isinstance(critic, BatchedContextCritic):
-            # Saved optimizer states of the per-critic layout load into the stacked one.
-            critic.optimizer.register_load_state_dict_pre_hook(critic.load_plain_optimizer_state)
+        modules: list[nn.Module] = [self.actor, self.critic]  # type: ignore[list-item]
+        for module in modules:
+            # Optimizer states saved by older versions load into this version's layout.
+            optimizer: th.optim.Optimizer = module.optimizer  # type: ignore[assignment]
+            optimizer.register_load_state_dict_pre_hook(functools.partial(legacy.upgrade_optimizer_state, module))
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> ContextCritic:
         """
         A critic with an encoder of its own per Q-network (and the upstream policy's critic arguments).
 
         :param features_extractor: Must be None: no encoder is shared.
-        :return: A ``BatchedContextCritic`` (``batched_critics=True``) or a ``ContextCritic``.
+        :return: The critic, its encoders drawn one after the other, as separate extractors.
         """
         if features_extractor is not None:
             raise ValueError(f"{type(self).__name__}'s critic builds its own encoders; it takes no shared features extractor.")
         critic_kwargs: dict[str, Any] = dict(self.critic_kwargs)
         extractors = [self.make_features_extractor() for _ in range(int(critic_kwargs["n_critics"]))]
         critic_kwargs.update(features_extractors=extractors, features_dim=extractors[0].features_dim)
-        critic_class = BatchedContextCritic if self.batched_critics else ContextCritic
-        return critic_class(**critic_kwargs).to(self.device)
+        return ContextCritic(**critic_kwargs).to(self.device)
 
 
 # ContextCritic is not a ContinuousCritic (it has an encoder per network): make_critic returns another type.
@@ -567,62 +410,16 @@ class TransformerTD3Policy(ContextPolicyMixin, TD3Policy):  # type: ignore[misc]
     Q-value, with the action joining at the head's input. A Dict space without a window is a window of
     one, which gives the paper's TD3 and TD3+HER baselines the same architecture.
 
-    Paper: https://arxiv.org/abs/2503.15895
+    Its arguments are ``ContextPolicyMixin``'s: the spaces, the schedule, ``net_arch`` (default
+    ``[256, 256, 256]``), the optimizer, the transformer's settings by name, and SB3's ``TD3Policy``
+    arguments (``activation_fn``, ``normalize_images``, ``n_critics``: the number of Q-values, each with
+    its own encoder and head).
 
-    :param observation_space: Goal-env Dict space (from ``ContextWindowWrapper`` or not).
-    :param action_space: Action space.
-    :param lr_schedule: Learning rate schedule (could be constant).
-    :param net_arch: Hidden layer sizes of the heads, a list or ``dict(pi=[...], qf=[...])``; the paper's
-        heads have depth three, hence ``[256, 256, 256]`` by default.
-    :param activation_fn: Activation function of the heads.
-    :param normalize_images: Whether to divide image observations by 255 (unused: goal spaces are vectors).
-    :param optimizer_class: The optimizer to use, ``th.optim.Adam`` by default.
-    :param optimizer_kwargs: Additional keyword arguments, excluding the learning rate, for the optimizer.
-        With Adam and neither ``fused`` nor ``foreach`` given, ``fused=True`` is added.
-    :param n_critics: Number of Q-values, each with its own encoder and head.
-    :param share_features_extractor: Must be False: the actor and each Q have their own encoder.
-    :param batched_critics: Evaluate the critics' encoders and heads as stacked modules, one batched
-        matmul per layer for all Q-values (``BatchedContextCritic``); False keeps one module per Q-value
-        (``ContextCritic``). The same model from the same seed and the same updates to float rounding;
-        the batched one also reads the critic frozen in the actor loss, and takes fewer operator calls
-        (``benchmarks/update.py --compare-plain`` times both).
-    :param transformer: The transformer's settings by name, ``sb3_conther.TransformerSettings``' fields:
-        ``d_model`` (64), ``n_heads`` (2), ``n_layers`` (1), ``ff_dim`` (128), ``gated`` (False),
-        ``gate_bias`` (2.0), ``concat_last_step`` (True: v1; False: v0).
+    Paper: https://arxiv.org/abs/2503.15895
     """
 
     critic: ContextCritic  # type: ignore[assignment]
     critic_target: ContextCritic  # type: ignore[assignment]
-
-    def __init__(
-        self,
-        observation_space: spaces.Space,
-        action_space: spaces.Box,
-        lr_schedule: Schedule,
-        net_arch: list[int] | dict[str, list[int]] | None = None,
-        activation_fn: type[nn.Module] = nn.ReLU,
-        normalize_images: bool = True,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
-        optimizer_kwargs: dict[str, Any] | None = None,
-        n_critics: int = 2,
-        share_features_extractor: bool = False,
-        batched_critics: bool = True,
-        **transformer: Any,
-    ) -> None:
-        context = self._context_arguments(
-            observation_space, optimizer_class, optimizer_kwargs, share_features_extractor, batched_critics, transformer
-        )
-        super().__init__(
-            observation_space,
-            action_space,
-            lr_schedule,
-            net_arch=[256, 256, 256] if net_arch is None else net_arch,
-            activation_fn=activation_fn,
-            normalize_images=normalize_images,
-            optimizer_class=optimizer_class,
-            n_critics=n_critics,
-            **context,
-        )
 
 
 def register_policy_aliases() -> None:

@@ -1,4 +1,10 @@
-"""Transformer layers for CONTHER: TrXL-I blocks (optionally GTrXL-gated) over a context window."""
+"""
+Transformer layers for CONTHER: TrXL-I blocks (optionally GTrXL-gated) over a context window.
+
+One implementation serves every encoder: each layer holds ``n_stack`` independent copies of its
+parameters on a leading axis, the actor's encoder being a stack of one and the critics' encoders one
+stack of ``n_critics``, evaluated together by one batched matmul per layer.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +19,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_conther import legacy
 from sb3_conther.wrappers import check_goal_space, window_len_of
 
 
@@ -21,7 +28,7 @@ class TransformerSettings:
     """
     The context Transformer's settings, declared once for every module that reads them.
 
-    ``TrXLIBlock``, ``TrXLIEncoder``, their stacked forms, ``ContextTransformerExtractor``, the
+    ``TrXLIBlock``, ``TrXLIEncoder``, ``ContextTransformerExtractor``, the
     critics and the policies all take this object; the policies build it from their flat keyword
     arguments (``policy_kwargs=dict(d_model=64, concat_last_step=False)``, as RL Zoo's YAML writes them),
     so that a setting has one name, one default and one check.
@@ -143,37 +150,138 @@ def last_token_attention(h: th.Tensor, weight: th.Tensor, bias: th.Tensor, n_hea
     return (values + b_v.unsqueeze(1)).unsqueeze(2)
 
 
+# Stacked layers: n_stack independent copies of a layer, weights stacked on a leading axis and
+# activations carrying the same axis, (n_stack, ...). The critics are one stack of n_critics copies,
+# evaluated by one batched matmul per layer; the actor's encoder is a stack of one. The number of
+# copies is read from the parameters' shape at each call, so a slice of every parameter
+# (torch.func.functional_call with ``p[:1]``) evaluates a subset of the copies.
+
+
+def stacked_linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None = None) -> th.Tensor:
+    """
+    ``n`` independent affine maps in one batched matmul: ``out[j] = x[j] @ weight[j].T + bias[j]``.
+
+    :param x: Inputs, shape (n, ..., in_features); a stride-0 ``expand`` of one shared input is fine.
+    :param weight: Stacked weights, shape (n, out_features, in_features).
+    :param bias: Stacked biases, shape (n, out_features), or None.
+    :return: Shape (n, ..., out_features).
+    """
+    transposed = weight.transpose(1, 2)
+    if x.dim() == 3:  # the common case, without the reshapes (each op costs a few microseconds)
+        return th.bmm(x, transposed) if bias is None else th.baddbmm(bias.unsqueeze(1), x, transposed)
+    rows = x.reshape(x.shape[0], -1, x.shape[-1])
+    out = th.bmm(rows, transposed) if bias is None else th.baddbmm(bias.unsqueeze(1), rows, transposed)
+    return out.view(*x.shape[:-1], weight.shape[1])
+
+
+class StackedLinear(nn.Module):
+    """
+    ``n_stack`` independent ``nn.Linear(in_features, out_features)`` with weights of shape (n_stack, out, in).
+
+    Each copy is initialised as ``nn.Linear`` initialises itself (uniform in +-1/sqrt(in_features) for
+    weight and bias), from its own draws: a stack of one draws what ``nn.Linear`` draws.
+
+    :param n_stack: Number of copies.
+    :param in_features: Input size of each copy.
+    :param out_features: Output size of each copy.
+    :param bias: Whether each copy has a bias.
+    """
+
+    def __init__(self, n_stack: int, in_features: int, out_features: int, bias: bool = True) -> None:
+        super().__init__()
+        self.in_features = in_features
+        self.out_features = out_features
+        self.weight = nn.Parameter(th.empty(n_stack, out_features, in_features))
+        self.bias = nn.Parameter(th.empty(n_stack, out_features)) if bias else None
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        # Copy by copy, weight then bias, as n separate nn.Linear would draw them.
+        for j in range(self.weight.shape[0]):
+            nn.init.kaiming_uniform_(self.weight[j], a=math.sqrt(5))
+            if self.bias is not None:
+                bound = 1 / math.sqrt(self.in_features) if self.in_features > 0 else 0.0
+                nn.init.uniform_(self.bias[j], -bound, bound)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        """
+        A stack of one (the actor's encoder, or one critic selected) is evaluated by ``F.linear`` on
+        its only copy: the kernel, and so the float results, of a plain ``nn.Linear`` on every machine.
+
+        :param x: Shape (n_stack, ..., in_features).
+        :return: Shape (n_stack, ..., out_features).
+        """
+        if self.weight.shape[0] == 1:
+            return F.linear(x[0], self.weight[0], None if self.bias is None else self.bias[0]).unsqueeze(0)
+        return stacked_linear(x, self.weight, self.bias)
+
+
+class StackedLayerNorm(nn.Module):
+    """
+    ``n_stack`` independent ``nn.LayerNorm(d_model)``, weights of shape (n_stack, d_model).
+
+    Evaluated copy by copy: the CPU kernel of ``F.layer_norm`` with its affine map fused is faster than a
+    normalisation of the whole stack followed by a broadcast affine map, forward and backward.
+
+    :param n_stack: Number of copies.
+    :param d_model: Normalised size (the last dimension).
+    :param eps: Added to the variance, as in ``nn.LayerNorm``.
+    """
+
+    def __init__(self, n_stack: int, d_model: int, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.d_model = d_model
+        self.eps = eps
+        self.weight = nn.Parameter(th.ones(n_stack, d_model))
+        self.bias = nn.Parameter(th.zeros(n_stack, d_model))
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        """
+        :param x: Shape (n_stack, ..., d_model).
+        :return: The same shape.
+        """
+        rows = zip(x.unbind(0), self.weight.unbind(0), self.bias.unbind(0), strict=True)
+        return th.stack([F.layer_norm(row, (self.d_model,), weight, bias, self.eps) for row, weight, bias in rows])
+
+
 class GRUGate(nn.Module):
     """
-    GRU-type gate of GTrXL (Parisotto et al. 2020, eq. 4), used in place of the residual add.
+    GRU-type gate of GTrXL (Parisotto et al. 2020, eq. 4), used in place of the residual add; ``n_stack`` copies.
 
     ``g(x, y)`` mixes the residual stream ``x`` with the sub-layer output ``y``. The update gate is
     shifted by ``-gate_bias`` so that at initialisation ``g(x, y)`` is close to ``x`` (an identity map).
 
     :param d_model: Width of the residual stream.
     :param gate_bias: Initial value of the (learned) update-gate bias b_g; the paper recommends 2.
+    :param n_stack: Number of independent copies (the leading axis of parameters and activations).
     """
 
-    def __init__(self, d_model: int, gate_bias: float = 2.0) -> None:
+    def __init__(self, d_model: int, gate_bias: float = 2.0, n_stack: int = 1) -> None:
         super().__init__()
         # W_r, W_z, W_g act on y; U_r, U_z on x; U_g on r * x. Fused where they share an input.
-        self.w_y = nn.Linear(d_model, 3 * d_model, bias=False)
-        self.u_rz = nn.Linear(d_model, 2 * d_model, bias=False)
-        self.u_g = nn.Linear(d_model, d_model, bias=False)
-        self.gate_bias = nn.Parameter(th.full((d_model,), float(gate_bias)))
+        self.w_y = StackedLinear(n_stack, d_model, 3 * d_model, bias=False)
+        self.u_rz = StackedLinear(n_stack, d_model, 2 * d_model, bias=False)
+        self.u_g = StackedLinear(n_stack, d_model, d_model, bias=False)
+        self.gate_bias = nn.Parameter(th.full((n_stack, d_model), float(gate_bias)))
 
     def forward(self, x: th.Tensor, y: th.Tensor) -> th.Tensor:
+        """
+        :param x: The residual stream, shape (n_stack, ..., d_model).
+        :param y: The sub-layer output, the same shape.
+        :return: The gated stream, the same shape.
+        """
         wr_y, wz_y, wg_y = self.w_y(y).chunk(3, dim=-1)
         ur_x, uz_x = self.u_rz(x).chunk(2, dim=-1)
         reset = th.sigmoid(wr_y + ur_x)
-        update = th.sigmoid(wz_y + uz_x - self.gate_bias)
+        shape = (x.shape[0],) + (1,) * (x.dim() - 2) + (x.shape[-1],)
+        update = th.sigmoid(wz_y + uz_x - self.gate_bias.view(shape))
         candidate = th.tanh(wg_y + self.u_g(reset * x))
         return (1.0 - update) * x + update * candidate
 
 
 class TrXLIBlock(nn.Module):
     """
-    One TrXL-I block (Parisotto et al. 2020, "identity map reordering").
+    One TrXL-I block (Parisotto et al. 2020, "identity map reordering"), in ``n_stack`` independent copies.
 
     LayerNorm sits on each sub-layer's input only and a ReLU on each sub-layer's output, before the
     residual add: ``x = x + relu(MHA(LN(x)))``, then ``x = x + relu(FF(LN(x)))``. With ``gated=True``
@@ -181,47 +289,43 @@ class TrXLIBlock(nn.Module):
     online ones in train mode, so dropout would make them disagree.
 
     :param settings: Sizes and gating (``d_model``, ``n_heads``, ``ff_dim``, ``gated``, ``gate_bias``).
+    :param n_stack: Number of independent copies (the leading axis of parameters and activations).
     """
 
-    def __init__(self, settings: TransformerSettings) -> None:
+    def __init__(self, settings: TransformerSettings, n_stack: int = 1) -> None:
         super().__init__()
         d_model, n_heads, ff_dim = settings.d_model, settings.n_heads, settings.ff_dim
-        gated, gate_bias = settings.gated, settings.gate_bias
         self.d_model = d_model
         self.n_heads = n_heads
-        self.head_dim = d_model // n_heads
-        self.norm_attn = nn.LayerNorm(d_model)
-        self.qkv = nn.Linear(d_model, 3 * d_model)  # fused Q, K, V projection
-        self.out = nn.Linear(d_model, d_model)
-        self.norm_ff = nn.LayerNorm(d_model)
-        self.ff = nn.Sequential(nn.Linear(d_model, ff_dim), nn.ReLU(), nn.Linear(ff_dim, d_model))
-        self.gate_attn: GRUGate | None = GRUGate(d_model, gate_bias) if gated else None
-        self.gate_ff: GRUGate | None = GRUGate(d_model, gate_bias) if gated else None
-
-    def _heads(self, x: th.Tensor) -> th.Tensor:
-        # (batch, length, d_model) -> (batch, n_heads, length, head_dim)
-        return x.unflatten(-1, (self.n_heads, self.head_dim)).transpose(1, 2)
+        self.norm_attn = StackedLayerNorm(n_stack, d_model)
+        self.qkv = StackedLinear(n_stack, d_model, 3 * d_model)  # fused Q, K, V projection
+        self.out = StackedLinear(n_stack, d_model, d_model)
+        self.norm_ff = StackedLayerNorm(n_stack, d_model)
+        self.ff = nn.Sequential(StackedLinear(n_stack, d_model, ff_dim), nn.ReLU(), StackedLinear(n_stack, ff_dim, d_model))
+        self.gate_attn: GRUGate | None = GRUGate(d_model, settings.gate_bias, n_stack) if settings.gated else None
+        self.gate_ff: GRUGate | None = GRUGate(d_model, settings.gate_bias, n_stack) if settings.gated else None
 
     def _attention(self, q: th.Tensor, k: th.Tensor, v: th.Tensor) -> th.Tensor:
-        """Multi-head scaled dot-product attention, (batch, length, d_model) in and out."""
-        if q.shape[1] == 1:
+        """Multi-head scaled dot-product attention, (n_stack, batch, length, d_model) in and out."""
+        if q.shape[-2] == 1:
             return one_query_attention(q, k, v, self.n_heads)
-        attn = F.scaled_dot_product_attention(self._heads(q), self._heads(k), self._heads(v))
-        return attn.transpose(1, 2).flatten(-2)
+        shape = q.shape
+        # (n_stack * batch, n_heads, length, head_dim): the copies are independent, like samples.
+        q, k, v = (t.flatten(0, 1).unflatten(-1, (self.n_heads, -1)).transpose(1, 2) for t in (q, k, v))
+        return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(shape)
 
     def forward(self, x: th.Tensor, last_only: bool = False) -> th.Tensor:
         """
-        :param x: Tokens, shape (batch, length, d_model).
-        :param last_only: Return the last token only, shape (batch, 1, d_model). Keys and values still
-            come from every token, so the result equals ``forward(x)[:, -1:]``, but queries, the output
-            projection and the feed-forward run on one token instead of ``length``.
+        :param x: Tokens, shape (n_stack, batch, length, d_model).
+        :param last_only: Return the last token only, shape (n_stack, batch, 1, d_model). Keys and values
+            still come from every token, so the result equals ``forward(x)[:, :, -1:]``, but queries, the
+            output projection and the feed-forward run on one token instead of ``length``.
         :return: The transformed tokens.
         """
         h = self.norm_attn(x)
         if last_only:
-            # The stacked form with a stack of one.
-            weight, bias = self.qkv.weight.unsqueeze(0), self.qkv.bias.unsqueeze(0)
-            attended, x = last_token_attention(h.unsqueeze(0), weight, bias, self.n_heads).squeeze(0), x[:, -1:]
+            assert self.qkv.bias is not None
+            attended, x = last_token_attention(h, self.qkv.weight, self.qkv.bias, self.n_heads), x[:, :, -1:]
         else:
             attended = self._attention(*self.qkv(h).chunk(3, dim=-1))
         y = F.relu(self.out(attended))
@@ -232,37 +336,44 @@ class TrXLIBlock(nn.Module):
 
 class TrXLIEncoder(nn.Module):
     """
-    Token projection, learned positional embeddings and a stack of TrXL-I blocks; reads the last token.
+    Token projection, learned positional embeddings and TrXL-I blocks, in ``n_stack`` independent copies
+    reading the same tokens; reads the last token.
 
-    Only the last token is read, so the last block runs in its ``last_only`` mode: same output as the
-    full stack, a fraction of the cost.
+    The actor's encoder is a stack of one, the critics' one stack of ``n_critics``. Only the last token
+    is read, so the last block runs in its ``last_only`` mode: same output as the full stack, a
+    fraction of the cost. A state dict of one encoder without the stack axis (the actor's, saved by
+    sb3_conther 0.3.0 and older) loads into a stack of one (``sb3_conther.legacy.add_stack_axis``).
 
     :param token_dim: Size of one input token (one step of the window).
     :param window_len: Number of tokens (K+1).
     :param settings: Sizes, depth (``n_layers`` blocks) and gating; ``concat_last_step`` is not read here.
+    :param n_stack: Number of independent copies (the leading axis of every parameter).
     """
 
-    def __init__(self, token_dim: int, window_len: int, settings: TransformerSettings | None = None) -> None:
+    def __init__(self, token_dim: int, window_len: int, settings: TransformerSettings | None = None, n_stack: int = 1) -> None:
         super().__init__()
         settings = TransformerSettings() if settings is None else settings
         self.settings = settings
+        self.token_dim = token_dim
         self.window_len = window_len
         self.d_model = settings.d_model
-        self.token_proj = nn.Linear(token_dim, settings.d_model)
-        self.pos_embedding = nn.Parameter(th.zeros(window_len, settings.d_model))
+        self.token_proj = StackedLinear(n_stack, token_dim, settings.d_model)
+        self.pos_embedding = nn.Parameter(th.zeros(n_stack, window_len, settings.d_model))
         nn.init.normal_(self.pos_embedding, std=0.02)
-        self.blocks = nn.ModuleList(TrXLIBlock(settings) for _ in range(settings.n_layers))
+        self.blocks = nn.ModuleList(TrXLIBlock(settings, n_stack) for _ in range(settings.n_layers))
+        self.register_load_state_dict_pre_hook(legacy.add_stack_axis)
 
     def forward(self, tokens: th.Tensor) -> th.Tensor:
         """
-        :param tokens: Shape (batch, window_len, token_dim), oldest step first.
-        :return: The encoding of the last token, shape (batch, d_model).
+        :param tokens: Shape (batch, window_len, token_dim), oldest step first, shared by the copies.
+        :return: Each copy's encoding of the last token, shape (n_stack, batch, d_model).
         """
-        x = self.token_proj(tokens) + self.pos_embedding
+        n_stack = self.pos_embedding.shape[0]
+        x = self.token_proj(tokens.unsqueeze(0).expand(n_stack, *tokens.shape)) + self.pos_embedding.unsqueeze(1)
         last = len(self.blocks) - 1
         for index, block in enumerate(self.blocks):
             x = block(x, last_only=index == last)
-        return x[:, -1]
+        return x[:, :, -1]
 
 
 def window_shape(observation_space: spaces.Space, what: str = "ContextTransformerExtractor") -> tuple[int, int, int]:
@@ -315,9 +426,9 @@ class ContextTransformerExtractor(BaseFeaturesExtractor):
 
     Tokens are the per-step concatenation (observation, desired_goal) of the window, the observation
     ending with the previous action under ``ContextWindowWrapper(past_actions=True)``;
-    ``achieved_goal`` is not read. The output is the TrXL-I encoding of the last token, followed,
-    when ``concat_last_step`` is True (CONTHER-v1), by the raw last-step token (that step's
-    observation, previous action included, and desired goal).
+    ``achieved_goal`` is not read. The output is the TrXL-I encoding of the last token (a
+    ``TrXLIEncoder`` stack of one), followed, when ``concat_last_step`` is True (CONTHER-v1), by the
+    raw last-step token (that step's observation, previous action included, and desired goal).
 
     Paper: https://arxiv.org/abs/2503.15895
 
@@ -337,223 +448,7 @@ class ContextTransformerExtractor(BaseFeaturesExtractor):
         self.concat_last_step = settings.concat_last_step
         self.encoder = TrXLIEncoder(token_dim, window_len, settings)
 
-    def tokens(self, observations: dict[str, th.Tensor]) -> th.Tensor:
-        """
-        :param observations: Preprocessed Dict observation, batched.
-        :return: Tokens of shape (batch, window_len, obs_dim + goal_dim).
-        """
-        return goal_tokens(observations)
-
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
-        tokens = self.tokens(observations)
-        encoded = self.encoder(tokens)
+        tokens = goal_tokens(observations)
+        encoded = self.encoder(tokens)[0]
         return th.cat([encoded, tokens[:, -1]], dim=-1) if self.concat_last_step else encoded
-
-
-# Stacked layers: n independent copies of a layer, weights stacked on a leading axis, evaluated by one
-# batched matmul. Activations carry the same leading axis, (n, ...). The number of copies is read from
-# the parameters' shape at each call, so a slice of every parameter (torch.func.functional_call with
-# ``p[:1]``) evaluates a subset of the copies.
-
-
-def stacked_linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None = None) -> th.Tensor:
-    """
-    ``n`` independent affine maps in one batched matmul: ``out[j] = x[j] @ weight[j].T + bias[j]``.
-
-    :param x: Inputs, shape (n, ..., in_features); a stride-0 ``expand`` of one shared input is fine.
-    :param weight: Stacked weights, shape (n, out_features, in_features).
-    :param bias: Stacked biases, shape (n, out_features), or None.
-    :return: Shape (n, ..., out_features).
-    """
-    transposed = weight.transpose(1, 2)
-    if x.dim() == 3:  # the common case, without the reshapes (each op costs a few microseconds)
-        return th.bmm(x, transposed) if bias is None else th.baddbmm(bias.unsqueeze(1), x, transposed)
-    rows = x.reshape(x.shape[0], -1, x.shape[-1])
-    out = th.bmm(rows, transposed) if bias is None else th.baddbmm(bias.unsqueeze(1), rows, transposed)
-    return out.view(*x.shape[:-1], weight.shape[1])
-
-
-class StackedLinear(nn.Module):
-    """
-    ``n_stack`` independent ``nn.Linear(in_features, out_features)`` with weights of shape (n_stack, out, in).
-
-    Each copy is initialised as ``nn.Linear`` initialises itself (uniform in +-1/sqrt(in_features) for
-    weight and bias), from its own draws.
-
-    :param n_stack: Number of copies.
-    :param in_features: Input size of each copy.
-    :param out_features: Output size of each copy.
-    :param bias: Whether each copy has a bias.
-    """
-
-    def __init__(self, n_stack: int, in_features: int, out_features: int, bias: bool = True) -> None:
-        super().__init__()
-        self.in_features = in_features
-        self.out_features = out_features
-        self.weight = nn.Parameter(th.empty(n_stack, out_features, in_features))
-        self.bias = nn.Parameter(th.empty(n_stack, out_features)) if bias else None
-        self.reset_parameters()
-
-    def reset_parameters(self) -> None:
-        # Copy by copy, weight then bias, as n separate nn.Linear would draw them.
-        for j in range(self.weight.shape[0]):
-            nn.init.kaiming_uniform_(self.weight[j], a=math.sqrt(5))
-            if self.bias is not None:
-                bound = 1 / math.sqrt(self.in_features) if self.in_features > 0 else 0.0
-                nn.init.uniform_(self.bias[j], -bound, bound)
-
-    def forward(self, x: th.Tensor) -> th.Tensor:
-        """
-        :param x: Shape (n_stack, ..., in_features).
-        :return: Shape (n_stack, ..., out_features).
-        """
-        return stacked_linear(x, self.weight, self.bias)
-
-
-class StackedLayerNorm(nn.Module):
-    """
-    ``n_stack`` independent ``nn.LayerNorm(d_model)``, weights of shape (n_stack, d_model).
-
-    Evaluated copy by copy: the CPU kernel of ``F.layer_norm`` with its affine map fused is faster than a
-    normalisation of the whole stack followed by a broadcast affine map, forward and backward.
-
-    :param n_stack: Number of copies.
-    :param d_model: Normalised size (the last dimension).
-    :param eps: Added to the variance, as in ``nn.LayerNorm``.
-    """
-
-    def __init__(self, n_stack: int, d_model: int, eps: float = 1e-5) -> None:
-        super().__init__()
-        self.d_model = d_model
-        self.eps = eps
-        self.weight = nn.Parameter(th.ones(n_stack, d_model))
-        self.bias = nn.Parameter(th.zeros(n_stack, d_model))
-
-    def forward(self, x: th.Tensor) -> th.Tensor:
-        """
-        :param x: Shape (n_stack, ..., d_model).
-        :return: The same shape.
-        """
-        rows = zip(x.unbind(0), self.weight.unbind(0), self.bias.unbind(0), strict=True)
-        return th.stack([F.layer_norm(row, (self.d_model,), weight, bias, self.eps) for row, weight, bias in rows])
-
-
-class StackedGRUGate(nn.Module):
-    """
-    ``n_stack`` independent ``GRUGate``; parameters and names as there, with a leading stack axis.
-
-    :param n_stack: Number of copies.
-    :param d_model: Width of the residual stream.
-    :param gate_bias: Initial value of the update-gate bias.
-    """
-
-    def __init__(self, n_stack: int, d_model: int, gate_bias: float = 2.0) -> None:
-        super().__init__()
-        self.w_y = StackedLinear(n_stack, d_model, 3 * d_model, bias=False)
-        self.u_rz = StackedLinear(n_stack, d_model, 2 * d_model, bias=False)
-        self.u_g = StackedLinear(n_stack, d_model, d_model, bias=False)
-        self.gate_bias = nn.Parameter(th.full((n_stack, d_model), float(gate_bias)))
-
-    def forward(self, x: th.Tensor, y: th.Tensor) -> th.Tensor:
-        wr_y, wz_y, wg_y = self.w_y(y).chunk(3, dim=-1)
-        ur_x, uz_x = self.u_rz(x).chunk(2, dim=-1)
-        reset = th.sigmoid(wr_y + ur_x)
-        shape = (x.shape[0],) + (1,) * (x.dim() - 2) + (x.shape[-1],)
-        update = th.sigmoid(wz_y + uz_x - self.gate_bias.view(shape))
-        candidate = th.tanh(wg_y + self.u_g(reset * x))
-        return (1.0 - update) * x + update * candidate
-
-
-class StackedTrXLIBlock(nn.Module):
-    """
-    ``n_stack`` independent ``TrXLIBlock``: the same computation on (n_stack, batch, length, d_model).
-
-    :param n_stack: Number of copies.
-    :param settings: Sizes and gating, as for ``TrXLIBlock``.
-    """
-
-    def __init__(self, n_stack: int, settings: TransformerSettings) -> None:
-        super().__init__()
-        d_model, n_heads, ff_dim = settings.d_model, settings.n_heads, settings.ff_dim
-        gated, gate_bias = settings.gated, settings.gate_bias
-        self.d_model = d_model
-        self.n_heads = n_heads
-        self.norm_attn = StackedLayerNorm(n_stack, d_model)
-        self.qkv = StackedLinear(n_stack, d_model, 3 * d_model)
-        self.out = StackedLinear(n_stack, d_model, d_model)
-        self.norm_ff = StackedLayerNorm(n_stack, d_model)
-        self.ff = nn.Sequential(StackedLinear(n_stack, d_model, ff_dim), nn.ReLU(), StackedLinear(n_stack, ff_dim, d_model))
-        self.gate_attn: StackedGRUGate | None = StackedGRUGate(n_stack, d_model, gate_bias) if gated else None
-        self.gate_ff: StackedGRUGate | None = StackedGRUGate(n_stack, d_model, gate_bias) if gated else None
-
-    def _attention(self, q: th.Tensor, k: th.Tensor, v: th.Tensor) -> th.Tensor:
-        """Multi-head scaled dot-product attention, (n_stack, batch, length, d_model) in and out."""
-        if q.shape[-2] == 1:
-            return one_query_attention(q, k, v, self.n_heads)
-        shape = q.shape
-        # (n_stack * batch, n_heads, length, head_dim): the copies are independent, like samples.
-        q, k, v = (t.flatten(0, 1).unflatten(-1, (self.n_heads, -1)).transpose(1, 2) for t in (q, k, v))
-        return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(shape)
-
-    def forward(self, x: th.Tensor, last_only: bool = False) -> th.Tensor:
-        """
-        :param x: Tokens, shape (n_stack, batch, length, d_model).
-        :param last_only: Return the last token only, shape (n_stack, batch, 1, d_model), as
-            ``TrXLIBlock.forward`` does.
-        :return: The transformed tokens.
-        """
-        h = self.norm_attn(x)
-        if last_only:
-            assert self.qkv.bias is not None
-            attended, x = last_token_attention(h, self.qkv.weight, self.qkv.bias, self.n_heads), x[:, :, -1:]
-        else:
-            attended = self._attention(*self.qkv(h).chunk(3, dim=-1))
-        y = F.relu(self.out(attended))
-        x = x + y if self.gate_attn is None else self.gate_attn(x, y)
-        y = F.relu(self.ff(self.norm_ff(x)))
-        return x + y if self.gate_ff is None else self.gate_ff(x, y)
-
-
-class StackedTrXLIEncoder(nn.Module):
-    """
-    ``n_stack`` independent ``TrXLIEncoder`` reading the same tokens; parameter names as there.
-
-    :param n_stack: Number of copies.
-    :param token_dim: Size of one input token.
-    :param window_len: Number of tokens (K+1).
-    :param settings: Sizes, depth and gating, as for ``TrXLIEncoder``.
-    """
-
-    def __init__(self, n_stack: int, token_dim: int, window_len: int, settings: TransformerSettings | None = None) -> None:
-        super().__init__()
-        settings = TransformerSettings() if settings is None else settings
-        self.settings = settings
-        self.window_len = window_len
-        self.d_model = settings.d_model
-        self.token_proj = StackedLinear(n_stack, token_dim, settings.d_model)
-        self.pos_embedding = nn.Parameter(th.zeros(n_stack, window_len, settings.d_model))
-        nn.init.normal_(self.pos_embedding, std=0.02)
-        self.blocks = nn.ModuleList(StackedTrXLIBlock(n_stack, settings) for _ in range(settings.n_layers))
-
-    @classmethod
-    def like(cls, encoder: TrXLIEncoder, n_stack: int) -> StackedTrXLIEncoder:
-        """
-        A stacked encoder of ``encoder``'s sizes (parameters freshly initialised).
-
-        :param encoder: The per-copy encoder whose sizes to take.
-        :param n_stack: Number of copies.
-        :return: The stacked encoder.
-        """
-        return cls(n_stack, encoder.token_proj.in_features, encoder.window_len, encoder.settings)
-
-    def forward(self, tokens: th.Tensor) -> th.Tensor:
-        """
-        :param tokens: Shape (batch, window_len, token_dim), oldest step first, shared by the copies.
-        :return: Each copy's encoding of the last token, shape (n_stack, batch, d_model).
-        """
-        n_stack = self.pos_embedding.shape[0]
-        x = self.token_proj(tokens.unsqueeze(0).expand(n_stack, *tokens.shape)) + self.pos_embedding.unsqueeze(1)
-        last = len(self.blocks) - 1
-        for index, block in enumerate(self.blocks):
-            x = block(x, last_only=index == last)
-        return x[:, :, -1]

@@ -428,7 +428,7 @@ def test_a_wrapper_pickled_before_past_actions_existed_steps_as_before() -> None
     old = ContextWindowWrapper.__new__(ContextWindowWrapper)
     old.__dict__.update(pickle.loads(pickle.dumps(state)))
     action = np.array([0.5, -0.5], np.float32)
-    for first, second in zip(old.step(action)[:2], reference.step(action)[:2]):
+    for first, second in zip(old.step(action)[:2], reference.step(action)[:2], strict=True):
         np.testing.assert_equal(first, second)
     assert old.observation_space["observation"].shape == (3, 4)
 

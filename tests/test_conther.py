@@ -20,9 +20,10 @@ from stable_baselines3.common.noise import NormalActionNoise
 
 from sb3_conther.buffers import ContextHerReplayBuffer
 from sb3_conther.conther import CONTHER
-from sb3_conther.policies import ContextCritic, TransformerTD3Policy, register_policy_aliases, unstack_critic_state
+from sb3_conther.policies import ContextCritic, TransformerTD3Policy, register_policy_aliases
 from sb3_conther.wrappers import ContextWindowWrapper
 from tests.goal_envs import HiddenVelocityPointEnv
+from tests.reference_layers import per_critic_layout
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SMALL: dict[str, Any] = dict(d_model=16, n_heads=2, n_layers=1, ff_dim=32, net_arch=[32, 32, 32])
@@ -91,11 +92,8 @@ def test_actor_loss_is_td3_with_q1_and_no_penalty() -> None:
 
 
 def per_critic_state(model: BaseAlgorithm) -> dict[str, th.Tensor]:
-    """A copy of the policy's state with the critics' entries named per Q-value (either critic layout)."""
-    state = {name: p.clone() for name, p in model.policy.state_dict().items()}
-    for prefix in ("critic.", "critic_target."):
-        unstack_critic_state(state, prefix)
-    return state
+    """A copy of the policy's state with the critics' entries named per Q-value (the per-module reference's layout)."""
+    return {name: p.clone() for name, p in per_critic_layout(model.policy.state_dict()).items()}
 
 
 @pytest.mark.parametrize(
@@ -134,6 +132,7 @@ from sb3_conther.buffers import ContextHerReplayBuffer
 from sb3_conther.conther import CONTHER
 from sb3_conther.wrappers import ContextWindowWrapper
 from tests.goal_envs import HiddenVelocityPointEnv
+from tests.reference_layers import per_critic_layout
 model = CONTHER.load({str(tmp_path / "model.zip")!r}, env=ContextWindowWrapper(HiddenVelocityPointEnv(), 3), device="cpu")
 assert (model.action_l2, model.actor_q, model.target_update) == (0.25, "q1", "delayed")
 assert model.replay_buffer_class is ContextHerReplayBuffer

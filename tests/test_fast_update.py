@@ -1,4 +1,4 @@
-"""The fast update (stacked critics, last-token attention, frozen heads) against the per-critic modules."""
+"""The fast update (stacked critics, last-token attention, frozen heads) against the per-module reference."""
 
 from __future__ import annotations
 
@@ -15,15 +15,10 @@ from stable_baselines3.common.logger import configure
 from torch import nn
 
 from sb3_conther.conther import CONTHER
-from sb3_conther.policies import (
-    BatchedContextCritic,
-    ContextCritic,
-    TransformerTD3Policy,
-    stack_critic_state,
-    unstack_critic_state,
-)
-from sb3_conther.torch_layers import StackedLinear, StackedTrXLIEncoder, TransformerSettings, TrXLIEncoder
+from sb3_conther.policies import ContextCritic, TransformerTD3Policy
+from sb3_conther.torch_layers import StackedLinear, TransformerSettings, TrXLIEncoder
 from sb3_conther.wrappers import ContextWindowWrapper
+from tests import reference_layers as ref
 from tests.goal_envs import HiddenVelocityPointEnv
 
 SMALL: dict[str, Any] = dict(d_model=16, n_heads=2, n_layers=1, ff_dim=24, net_arch=[32, 32, 32])
@@ -44,14 +39,17 @@ def make_env(context_len: int | None) -> HiddenVelocityPointEnv | ContextWindowW
 
 
 def make_model(batched: bool, context_len: int | None = 3, **kwargs: Any) -> CONTHER:
-    """A CONTHER model on the point mass, its buffer filled with the same random transitions for every call."""
+    """
+    A CONTHER model on the point mass, its buffer filled with the same random transitions for every call:
+    the package's (``batched``) or the per-module reference (``tests.reference_layers``).
+    """
     algo_kwargs = {key: kwargs.pop(key) for key in ("actor_q", "policy_delay") if key in kwargs}
     model = CONTHER(
-        "ContextTransformerPolicy",
+        "ContextTransformerPolicy" if batched else ref.PerCriticTD3Policy,
         make_env(context_len),
         replay_buffer_class=DictReplayBuffer,
         buffer_size=200,
-        policy_kwargs={**SMALL, **kwargs, "batched_critics": batched},
+        policy_kwargs={**SMALL, **kwargs},
         seed=0,
         device="cpu",
         **algo_kwargs,
@@ -71,17 +69,16 @@ def make_model(batched: bool, context_len: int | None = 3, **kwargs: Any) -> CON
 
 
 def per_critic(state: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
-    """``state`` with the critics' entries in the per-critic layout (a copy)."""
-    state = dict(state)
-    for prefix in ("critic.", "critic_target."):
-        unstack_critic_state(state, prefix)
-    return state
+    """``state`` in the reference's layout (a copy): critics per Q-value, the actor's encoder without its stack axis."""
+    return ref.per_critic_layout(state)
 
 
 def grads_of(model: CONTHER, prefix: str) -> dict[str, th.Tensor]:
-    """Gradients of the policy's parameters under ``prefix``, critics' per Q-value; zeros where there is none."""
+    """Gradients of the policy's parameters under ``prefix``, in the reference's layout; zeros where there is none."""
     grads = {name: th.zeros_like(p) if p.grad is None else p.grad.clone() for name, p in model.policy.named_parameters()}
-    return {name: grad for name, grad in per_critic(grads).items() if name.startswith(prefix)}
+    if not isinstance(model.policy, ref.PerCriticMixin):
+        grads = per_critic(grads)
+    return {name: grad for name, grad in grads.items() if name.startswith(prefix)}
 
 
 def losses(model: CONTHER, batch_size: int = 64) -> dict[str, Any]:
@@ -127,8 +124,8 @@ def test_batched_critic_is_the_per_critic_model_stacked(variant: dict[str, Any],
     th.manual_seed(0)
     batched = make_model(True, context_len, **variant)
     assert th.equal(rng_after_plain, th.get_rng_state())  # the rest of a run draws the same numbers
-    assert isinstance(plain.critic, ContextCritic) and not isinstance(plain.critic, BatchedContextCritic)
-    assert isinstance(batched.critic, BatchedContextCritic)
+    assert isinstance(plain.critic, ref.PerCriticContextCritic)
+    assert isinstance(batched.critic, ContextCritic)
     mine, reference = per_critic(batched.policy.state_dict()), plain.policy.state_dict()
     assert set(mine) == set(reference)
     for name in reference:
@@ -145,6 +142,8 @@ def test_batched_critic_is_the_per_critic_model_stacked(variant: dict[str, Any],
     th.testing.assert_close(
         batched.critic.q1_forward(data.observations, data.actions), plain.critic.q1_forward(data.observations, data.actions)
     )
+    # The actor's encoder, a stack of one, computes the reference's numbers bit for bit.
+    assert th.equal(batched.actor(data.observations), plain.actor(data.observations))
 
 
 @pytest.mark.parametrize("actor_q", ["min", "q1"])
@@ -172,8 +171,7 @@ def test_fast_update_takes_the_plain_optimizer_steps() -> None:
         losses(plain)
         # The plain gradients, stacked as the parameters are, so that Adam sees the very same numbers.
         grads = {name: th.zeros_like(p) if p.grad is None else p.grad for name, p in plain.policy.named_parameters()}
-        for prefix in ("critic.", "critic_target."):
-            stack_critic_state(grads, prefix)
+        grads = ref.to_package_layout(grads)
         for name, p in params.items():
             p.grad = grads[name].clone()
         for model in (plain, batched):
@@ -220,8 +218,8 @@ def test_stacked_linear_draws_as_separate_linears() -> None:
 def test_stacked_encoder_is_each_encoder(gated: bool, n_layers: int) -> None:
     th.manual_seed(0)
     settings = TransformerSettings(d_model=16, n_heads=4, n_layers=n_layers, ff_dim=24, gated=gated)
-    encoders = [TrXLIEncoder(4, 5, settings).double() for _ in range(3)]
-    stacked = StackedTrXLIEncoder.like(encoders[0], 3).double()
+    encoders = [ref.TrXLIEncoder(4, 5, settings).double() for _ in range(3)]
+    stacked = TrXLIEncoder(4, 5, settings, n_stack=3).double()
     states = [encoder.state_dict() for encoder in encoders]
     stacked.load_state_dict({name: th.stack([state[name] for state in states]) for name in states[0]})
     tokens = th.randn(6, 5, 4, dtype=th.float64)
@@ -230,13 +228,15 @@ def test_stacked_encoder_is_each_encoder(gated: bool, n_layers: int) -> None:
 
 
 def test_a_per_critic_checkpoint_loads_into_the_batched_layout(tmp_path: pathlib.Path) -> None:
-    """A model saved with the per-critic layout (before batched_critics existed) loads, optimizer state included."""
+    """A model saved with 0.2.0's layouts (per-critic modules, the actor's encoder unstacked) loads, optimizers included."""
     plain = make_model(False, n_critics=3)
     plain.train(gradient_steps=4, batch_size=32)
-    del plain.policy_kwargs["batched_critics"]  # as saved before the switch existed
     plain.save(tmp_path / "old.zip")
-    loaded = CONTHER.load(tmp_path / "old.zip", env=make_env(3), device="cpu")
-    assert isinstance(loaded.critic, BatchedContextCritic)
+    # As 0.2.0 saved it: this version's policy class, the reference's layouts.
+    loaded = CONTHER.load(
+        tmp_path / "old.zip", env=make_env(3), device="cpu", custom_objects={"policy_class": TransformerTD3Policy}
+    )
+    assert type(loaded.policy) is TransformerTD3Policy and isinstance(loaded.critic, ContextCritic)
     assert_states_close(per_critic(loaded.policy.state_dict()), plain.policy.state_dict(), rtol=0, atol=0)
     # Adam's moments, stacked as the parameters are
     plain_state = plain.critic.optimizer.state_dict()["state"]
@@ -251,6 +251,11 @@ def test_a_per_critic_checkpoint_loads_into_the_batched_layout(tmp_path: pathlib
     obs = {key: th.as_tensor(value) for key, value in sample(plain, 16).observations.items()}
     for a, b in zip(loaded.critic(obs, th.zeros(16, 2)), plain.critic(obs, th.zeros(16, 2)), strict=True):
         th.testing.assert_close(a, b)
+    # The actor's moments, shaped as its encoder's parameters now are (a stack of one)
+    actor_state = loaded.actor.optimizer.state_dict()["state"]
+    for index, (name, param) in enumerate(loaded.actor.named_parameters()):
+        assert actor_state[index]["exp_avg"].shape == param.shape, name
+    assert th.equal(loaded.actor(obs), plain.actor(obs))
     # and trains on from there (the buffer is not saved)
     loaded.replay_buffer, loaded._logger = plain.replay_buffer, plain.logger
     loaded.train(gradient_steps=2, batch_size=32)
@@ -263,8 +268,21 @@ def test_batched_policy_pickles_and_rebuilds() -> None:
     for (name, a), b in zip(policy.state_dict().items(), copy.state_dict().values(), strict=True):
         assert th.equal(a, b), name
     rebuilt = TransformerTD3Policy(**policy._get_constructor_parameters())
-    assert rebuilt.batched_critics and isinstance(rebuilt.critic, BatchedContextCritic)
+    assert "batched_critics" not in policy._get_constructor_parameters() and isinstance(rebuilt.critic, ContextCritic)
     rebuilt.load_state_dict(policy.state_dict())
+
+
+def test_batched_critics_is_accepted_ignored_and_deprecated() -> None:
+    """0.3.0's switch: either value builds the one model there is, with a DeprecationWarning naming it."""
+    th.manual_seed(0)
+    expected = make_model(True).policy.state_dict()
+    for value in (False, True):
+        th.manual_seed(0)
+        with pytest.warns(DeprecationWarning, match=r"batched_critics is ignored.*drop it"):
+            model = make_model(True, batched_critics=value)
+        assert isinstance(model.critic, ContextCritic)
+        for name, tensor in model.policy.state_dict().items():
+            assert th.equal(tensor, expected[name]), name
 
 
 def test_the_last_blocks_key_bias_gets_exactly_no_gradient() -> None:

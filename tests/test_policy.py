@@ -13,9 +13,10 @@ from gymnasium import spaces
 from stable_baselines3 import DDPG, TD3
 from torch.nn import functional as F
 
-from sb3_conther.policies import BatchedContextCritic, ContextCritic, TransformerTD3Policy, register_policy_aliases
-from sb3_conther.torch_layers import ContextTransformerExtractor, GRUGate, TransformerSettings, TrXLIBlock, TrXLIEncoder
+from sb3_conther.policies import ContextCritic, TransformerTD3Policy, register_policy_aliases
+from sb3_conther.torch_layers import ContextTransformerExtractor, GRUGate, TransformerSettings, TrXLIEncoder
 from sb3_conther.wrappers import ContextWindowWrapper
+from tests import reference_layers as ref
 from tests.goal_envs import HiddenVelocityPointEnv
 
 OBS_DIM, GOAL_DIM, ACTION_DIM = 2, 2, 2
@@ -32,9 +33,11 @@ def goal_space(context_len: int | None) -> spaces.Dict:
     return env.observation_space if context_len is None else ContextWindowWrapper(env, context_len).observation_space
 
 
-def make_policy(context_len: int | None = 3, **kwargs: Any) -> TransformerTD3Policy:
+def make_policy(
+    context_len: int | None = 3, policy_class: type[TransformerTD3Policy] = TransformerTD3Policy, **kwargs: Any
+) -> TransformerTD3Policy:
     action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
-    return TransformerTD3Policy(goal_space(context_len), action_space, constant_lr, **{**SMALL, **kwargs})
+    return policy_class(goal_space(context_len), action_space, constant_lr, **{**SMALL, **kwargs})
 
 
 def batch(space: spaces.Dict, size: int = 5, seed: int = 0) -> dict[str, th.Tensor]:
@@ -54,7 +57,8 @@ def test_output_shapes(context_len: int | None, concat_last_step: bool) -> None:
     assert len(q_values) == 2 and all(q.shape == (5, 1) for q in q_values)
     assert policy.critic.q1_forward(obs, actions).shape == (5, 1)
     window = 1 if context_len is None else context_len + 1
-    assert policy.actor.features_extractor.encoder.pos_embedding.shape == (window, SMALL["d_model"])
+    # The actor's encoder is a stack of one.
+    assert policy.actor.features_extractor.encoder.pos_embedding.shape == (1, window, SMALL["d_model"])
     # predict() goes through SB3's numpy -> tensor conversion and preprocess_obs for Dict spaces
     sample = {key: value.numpy() for key, value in obs.items()}
     predicted, _ = policy.predict(sample, deterministic=True)
@@ -76,26 +80,18 @@ def parameter_ids(module: th.nn.Module) -> set[int]:
     return {p.data_ptr() for p in module.parameters()}
 
 
-def critic_rows(critic: ContextCritic) -> list[dict[str, th.Tensor]]:
-    """Each Q-value's own parameters, named as in the per-critic layout, for either layout."""
-    if isinstance(critic, BatchedContextCritic):
-        return [critic.critic_parameters(j) for j in range(critic.n_critics)]
-    params = dict(critic.named_parameters())
-    return [
-        {name: p for name, p in params.items() if name.startswith((f"features_extractors.{j}.", f"qf{j}."))}
-        for j in range(critic.n_critics)
-    ]
+critic_rows = ref.critic_rows
 
 
 def storage_spans(tensors: list[th.Tensor]) -> list[tuple[int, int]]:
     return [(t.data_ptr(), t.data_ptr() + t.numel() * t.element_size()) for t in tensors]
 
 
-@pytest.mark.parametrize("batched_critics", [True, False])
-def test_every_network_has_its_own_encoder(batched_critics: bool) -> None:
-    policy = make_policy(n_critics=3, batched_critics=batched_critics)
+@pytest.mark.parametrize("policy_class", [TransformerTD3Policy, ref.PerCriticTD3Policy], ids=["stacked", "reference"])
+def test_every_network_has_its_own_encoder(policy_class: type[TransformerTD3Policy]) -> None:
+    policy = make_policy(n_critics=3, policy_class=policy_class)
     for critic in (policy.critic, policy.critic_target):
-        assert isinstance(critic, BatchedContextCritic if batched_critics else ContextCritic)
+        assert isinstance(critic, ContextCritic if policy_class is TransformerTD3Policy else ref.PerCriticContextCritic)
         assert not hasattr(critic, "features_extractor")
         rows = critic_rows(critic)
         assert len(rows) == 3 and all(rows)
@@ -154,10 +150,11 @@ def test_achieved_goal_is_not_read() -> None:
     assert th.equal(policy.actor(obs), policy.actor(other))
 
 
-# A straightforward TrXL-I over all tokens, written from the paper's equations, for comparison.
+# A straightforward TrXL-I over all tokens, written from the paper's equations, on the per-module
+# reference (tests.reference_layers), for comparison.
 
 
-def reference_gate(gate: GRUGate, x: th.Tensor, y: th.Tensor) -> th.Tensor:
+def reference_gate(gate: ref.GRUGate, x: th.Tensor, y: th.Tensor) -> th.Tensor:
     d = x.shape[-1]
     w_r, w_z, w_g = gate.w_y.weight[:d], gate.w_y.weight[d : 2 * d], gate.w_y.weight[2 * d :]
     u_r, u_z, u_g = gate.u_rz.weight[:d], gate.u_rz.weight[d:], gate.u_g.weight
@@ -167,7 +164,7 @@ def reference_gate(gate: GRUGate, x: th.Tensor, y: th.Tensor) -> th.Tensor:
     return (1 - z) * x + z * h
 
 
-def reference_block(block: TrXLIBlock, x: th.Tensor) -> th.Tensor:
+def reference_block(block: ref.TrXLIBlock, x: th.Tensor) -> th.Tensor:
     d, n_heads = block.d_model, block.n_heads
     hd = d // n_heads
     h = F.layer_norm(x, (d,), block.norm_attn.weight, block.norm_attn.bias)
@@ -186,11 +183,20 @@ def reference_block(block: TrXLIBlock, x: th.Tensor) -> th.Tensor:
     return x + y if block.gate_ff is None else reference_gate(block.gate_ff, x, y)
 
 
-def reference_encoder(encoder: TrXLIEncoder, tokens: th.Tensor) -> th.Tensor:
+def reference_encoder(encoder: ref.TrXLIEncoder, tokens: th.Tensor) -> th.Tensor:
     x = tokens @ encoder.token_proj.weight.T + encoder.token_proj.bias + encoder.pos_embedding
     for block in encoder.blocks:
         x = reference_block(block, x)
     return x[:, -1]
+
+
+def stacked(encoders: list[ref.TrXLIEncoder]) -> TrXLIEncoder:
+    """The package's encoder holding ``encoders`` as its copies (row j: encoder j's parameters)."""
+    first = encoders[0]
+    stack = TrXLIEncoder(first.token_proj.in_features, first.window_len, first.settings, n_stack=len(encoders))
+    states = [encoder.state_dict() for encoder in encoders]
+    stack.load_state_dict({name: th.stack([state[name] for state in states]) for name in states[0]})
+    return stack.to(first.pos_embedding.dtype)
 
 
 @pytest.mark.parametrize("gated", [False, True])
@@ -198,26 +204,59 @@ def reference_encoder(encoder: TrXLIEncoder, tokens: th.Tensor) -> th.Tensor:
 def test_last_token_fast_path_equals_full_reference(gated: bool, n_heads: int, n_layers: int, window: int) -> None:
     th.manual_seed(0)
     settings = TransformerSettings(d_model=16, n_heads=n_heads, n_layers=n_layers, ff_dim=24, gated=gated)
-    encoder = TrXLIEncoder(TOKEN_DIM, window, settings).double()
+    references = [ref.TrXLIEncoder(TOKEN_DIM, window, settings).double() for _ in range(2)]
     if gated:  # bias 0 so that the gates mix strongly and any mistake shows
-        for block in encoder.blocks:
+        for block in (block for encoder in references for block in encoder.blocks):
             for gate in (block.gate_attn, block.gate_ff):
                 assert gate is not None
                 gate.gate_bias.data.zero_()
     tokens = th.randn(6, window, TOKEN_DIM, dtype=th.float64)
-    expected = reference_encoder(encoder, tokens)
-    th.testing.assert_close(encoder(tokens), expected, rtol=1e-10, atol=1e-10)
+    expected = [reference_encoder(encoder, tokens) for encoder in references]
+    # The per-module reference, a stack of one, and a stack of two: each copy is the paper's encoder.
+    for encoder, want in zip(references, expected, strict=True):
+        th.testing.assert_close(encoder(tokens), want, rtol=1e-10, atol=1e-10)
+        th.testing.assert_close(stacked([encoder])(tokens)[0], want, rtol=1e-10, atol=1e-10)
+    package = stacked(references)
+    th.testing.assert_close(package(tokens), th.stack(expected), rtol=1e-10, atol=1e-10)
     # and block by block: the last-only mode is the full block read at its last token
-    x = th.randn(6, window, 16, dtype=th.float64)
-    for block in encoder.blocks:
-        th.testing.assert_close(block(x, last_only=True), block(x)[:, -1:], rtol=1e-10, atol=1e-10)
-        th.testing.assert_close(block(x), reference_block(block, x), rtol=1e-10, atol=1e-10)
+    x = th.randn(2, 6, window, 16, dtype=th.float64)
+    for index, block in enumerate(package.blocks):
+        th.testing.assert_close(block(x, last_only=True), block(x)[:, :, -1:], rtol=1e-10, atol=1e-10)
+        want = th.stack([reference_block(encoder.blocks[index], x[j]) for j, encoder in enumerate(references)])
+        th.testing.assert_close(block(x), want, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize(
+    "variant",
+    [dict(), dict(gated=True, gate_bias=0.5), dict(n_layers=3, n_heads=4), dict(concat_last_step=False)],
+    ids=str,
+)
+@pytest.mark.parametrize("context_len", [3, None])
+def test_a_stack_of_one_is_the_per_module_encoder_bit_for_bit(variant: dict[str, Any], context_len: int | None) -> None:
+    """The actor's encoder: 0.3.0's per-module numbers exactly, from the same draws, forward and backward (float32)."""
+    space = goal_space(context_len)
+    settings = TransformerSettings(**{**dict(d_model=16, n_heads=2, ff_dim=24), **variant})
+    th.manual_seed(0)
+    reference = ref.ReferenceExtractor(space, settings)
+    th.manual_seed(0)
+    package = ContextTransformerExtractor(space, settings)
+    for (name, p_ref), (_, p_pkg) in zip(reference.named_parameters(), package.named_parameters(), strict=True):
+        assert p_pkg.shape == (1, *p_ref.shape) and th.equal(p_pkg[0], p_ref), name
+    obs = batch(space, size=32)
+    outputs = [extractor(obs) for extractor in (reference, package)]
+    assert th.equal(outputs[0], outputs[1])
+    weights = th.randn_like(outputs[0])
+    for output in outputs:
+        (output * weights).sum().backward()
+    for (name, p_ref), (_, p_pkg) in zip(reference.named_parameters(), package.named_parameters(), strict=True):
+        assert p_ref.grad is not None and p_pkg.grad is not None
+        assert th.equal(p_pkg.grad[0], p_ref.grad), name
 
 
 def test_gru_gate_starts_near_identity() -> None:
     th.manual_seed(0)
     gate = GRUGate(16, gate_bias=2.0)
-    x, y = th.randn(8, 16), th.randn(8, 16)
+    x, y = th.randn(1, 8, 16), th.randn(1, 8, 16)  # a stack of one
     # z = sigmoid(. - 2) is about 0.12: the output stays closer to x than to the candidate
     assert (gate(x, y) - x).abs().mean() < 0.5 * (x.abs().mean())
 

@@ -17,8 +17,9 @@ from stable_baselines3 import SAC, TD3, HerReplayBuffer
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_conther import ContextHerReplayBuffer, ContextWindowWrapper, TransformerSACPolicy, TransformerTQCPolicy
-from sb3_conther.policies import BatchedContextCritic, ContextCritic
+from sb3_conther.policies import ContextCritic
 from sb3_conther.torch_layers import ContextTransformerExtractor
+from tests import reference_layers as ref
 from tests.goal_envs import HiddenVelocityPointEnv
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -34,11 +35,21 @@ def make_env(context_len: int | None = 3) -> HiddenVelocityPointEnv | ContextWin
     return env if context_len is None else ContextWindowWrapper(env, context_len)
 
 
-def make_model(algo: str, context_len: int | None = 3, policy_kwargs: dict[str, Any] | None = None, **kwargs: Any) -> Any:
+#: The per-module reference policies (``tests.reference_layers``), one module per critic.
+REFERENCE: dict[str, type] = {"sac": ref.PerCriticSACPolicy, "tqc": ref.PerCriticTQCPolicy}
+
+
+def make_model(
+    algo: str,
+    context_len: int | None = 3,
+    policy_kwargs: dict[str, Any] | None = None,
+    reference: bool = False,
+    **kwargs: Any,
+) -> Any:
+    """The package's context policy, or with ``reference`` the per-module one."""
     kwargs = {"replay_buffer_class": ContextHerReplayBuffer, **FAST, **kwargs}
-    return ALGOS[algo](
-        "ContextTransformerPolicy", make_env(context_len), policy_kwargs={**SMALL, **(policy_kwargs or {})}, **kwargs
-    )
+    policy = REFERENCE[algo] if reference else "ContextTransformerPolicy"
+    return ALGOS[algo](policy, make_env(context_len), policy_kwargs={**SMALL, **(policy_kwargs or {})}, **kwargs)
 
 
 def window_batch(context_len: int | None, size: int, seed: int = 0) -> dict[str, np.ndarray]:
@@ -58,18 +69,8 @@ def as_tensors(obs: dict[str, np.ndarray]) -> dict[str, th.Tensor]:
 
 
 def critic_rows(critic: ContextCritic) -> list[dict[str, th.Tensor]]:
-    """Each critic network's parameters, named as in ContextCritic with the index as ``*``, for either layout."""
-    if isinstance(critic, BatchedContextCritic):
-        rows = [critic.critic_parameters(j) for j in range(critic.n_critics)]
-    else:
-        rows = [
-            {
-                name: param
-                for name, param in critic.named_parameters()
-                if name.startswith((f"features_extractors.{j}.", f"qf{j}."))
-            }
-            for j in range(critic.n_critics)
-        ]
+    """Each critic network's parameters, named as in the per-critic layout with the index as ``*``, for either."""
+    rows = ref.critic_rows(critic)
     return [{re.sub(r"^(features_extractors\.|qf)\d+", r"\1*", name): param for name, param in row.items()} for row in rows]
 
 
@@ -102,11 +103,11 @@ def test_shapes(algo: str, context_len: int | None, concat_last_step: bool) -> N
 
 
 @pytest.mark.parametrize("algo", list(ALGOS))
-@pytest.mark.parametrize("batched_critics", [True, False])
-def test_every_network_has_its_own_encoder(algo: str, batched_critics: bool) -> None:
-    policy = make_model(algo, 3, {"batched_critics": batched_critics}).policy
+@pytest.mark.parametrize("reference", [False, True], ids=["stacked", "reference"])
+def test_every_network_has_its_own_encoder(algo: str, reference: bool) -> None:
+    policy = make_model(algo, 3, reference=reference).policy
     critic, target = policy.critic, policy.critic_target
-    assert type(critic) is (BatchedContextCritic if batched_critics else ContextCritic)
+    assert type(critic) is (ref.PerCriticContextCritic if reference else ContextCritic)
     for module in (critic, target):
         assert not hasattr(module, "features_extractor")  # nothing shared, not even with the actor
     # No tensor is shared: actor, critic and target own distinct storage.
@@ -126,9 +127,9 @@ def test_every_network_has_its_own_encoder(algo: str, batched_critics: bool) -> 
 
 @pytest.mark.parametrize("algo", list(ALGOS))
 def test_batched_critic_is_the_plain_one(algo: str) -> None:
-    """The same seed builds the same critics in both layouts, and they give the same values."""
-    plain = make_model(algo, 3, {"batched_critics": False}).policy
-    batched = make_model(algo, 3, {"batched_critics": True}).policy
+    """The same seed builds the same critics as the per-module reference, and they give the same values."""
+    plain = make_model(algo, 3, reference=True).policy
+    batched = make_model(algo, 3).policy
     obs = as_tensors(window_batch(3, 8))
     actions = th.rand(8, ACTION_DIM) * 2 - 1
     q_plain, q_batched = plain.critic(obs, actions), batched.critic(obs, actions)
@@ -137,7 +138,8 @@ def test_batched_critic_is_the_plain_one(algo: str) -> None:
     else:
         for a, b in zip(q_batched, q_plain, strict=True):
             th.testing.assert_close(a, b)
-    th.testing.assert_close(batched.actor(obs, deterministic=True), plain.actor(obs, deterministic=True))
+    # The actor's encoder, a stack of one, computes the reference's numbers bit for bit.
+    assert th.equal(batched.actor(obs, deterministic=True), plain.actor(obs, deterministic=True))
 
 
 @pytest.mark.parametrize("algo", list(ALGOS))
@@ -163,7 +165,9 @@ def test_training_with_context_her(algo: str) -> None:
 
 @pytest.mark.parametrize("algo", list(ALGOS))
 def test_save_and_load_in_a_fresh_process(algo: str, tmp_path: pathlib.Path) -> None:
-    model = make_model(algo, 3, {"gated": True, "concat_last_step": False, "batched_critics": False})
+    # 0.3.0's batched_critics=False, which a zip's policy_kwargs keep: accepted (and ignored) on both sides.
+    with pytest.warns(DeprecationWarning, match="batched_critics is ignored"):
+        model = make_model(algo, 3, {"gated": True, "concat_last_step": False, "batched_critics": False})
     model.learn(120)
     model.save(tmp_path / "model.zip")
     obs = window_batch(3, 20, seed=1)
@@ -175,11 +179,12 @@ import numpy as np
 import sb3_conther
 from {module} import {name}
 from sb3_conther.wrappers import ContextWindowWrapper
+from tests import reference_layers as ref
 from tests.goal_envs import HiddenVelocityPointEnv
 model = {name}.load({str(tmp_path / "model.zip")!r}, env=ContextWindowWrapper(HiddenVelocityPointEnv(), 3), device="cpu")
 policy = model.policy
 assert type(policy).__name__ == {type(model.policy).__name__!r}
-assert policy.settings.gated and not policy.settings.concat_last_step and not policy.batched_critics
+assert policy.settings.gated and not policy.settings.concat_last_step and not hasattr(policy, "batched_critics")
 assert type(model.replay_buffer).__name__ == "ContextHerReplayBuffer"
 obs = dict(np.load({str(tmp_path / "obs.npz")!r}))
 np.save({str(tmp_path / "actions.npy")!r}, model.predict(obs, deterministic=True)[0])
@@ -310,12 +315,12 @@ def test_windowed_space_with_plain_her_buffer_is_refused_at_construction(algo_cl
 
 
 @pytest.mark.parametrize("algo", list(ALGOS))
-@pytest.mark.parametrize("batched_critics", [True, False])
-def test_the_actor_loss_reads_the_critics_without_encoder_gradients(algo: str, batched_critics: bool) -> None:
+@pytest.mark.parametrize("reference", [False, True], ids=["stacked", "reference"])
+def test_the_actor_loss_reads_the_critics_without_encoder_gradients(algo: str, reference: bool) -> None:
     """SAC's and TQC's actor loss calls critic.forward: the encoders are skipped in backward, the training is unchanged."""
     models = []
     for detach in (True, False):
-        model = make_model(algo, 3, policy_kwargs=dict(batched_critics=batched_critics), train_freq=(1, "episode"))
+        model = make_model(algo, 3, reference=reference, train_freq=(1, "episode"))
         model.policy.critic.detach_encoders_for_actor = detach
         model.learn(120)  # 4 episodes, each trained after the second
         models.append(model)
