@@ -10,7 +10,7 @@ EXTRAS ?= tests,cluster,docs
 TORCH ?= torch==2.13.0
 TORCH_INDEX ?=
 
-.PHONY: setup setup-fetch test test-slow lint type docs train reproduce compare relabel-fix dynamics-check diagnose bench pictures clean
+.PHONY: setup setup-fetch test test-slow lint type docs train reproduce demo compare relabel-fix dynamics-check diagnose bench pictures clean
 
 # setuptools: torch 2.13 declares setuptools>=77.0.3 and a fresh CPython 3.11 venv has 65, which pip check
 # would report. pip check last: the ranges declared in setup.cfg fit together, every requirement is met.
@@ -62,6 +62,12 @@ train: setup
 # The same run to the paper's full budget of 25 epochs.
 reproduce: setup
 	$(BIN)/python -m sb3_conther.compare --env UR3Reach-v0 --variants conther_v1 --seeds 0 --threads 1 --progress --out runs/reproduce
+
+# The committed trained agent (demo/: CONTHER-v1 on UR3Reach-v0, seed 0, the paper's 25 epochs) plays
+# 150 deterministic steps, three goals, filmed offscreen by rl_zoo3's record_video: runs/demo/*.mp4.
+demo: setup
+	$(BIN)/python -m sb3_conther record_video --algo conther --env UR3Reach-v0 -f demo -n 150 --seed 0 -o runs/demo --no-render
+	@ls runs/demo/*.mp4
 
 # The studies behind docs/results.md, each declared once in studies/*.yml; a study resumes where it
 # stopped, and `python -m sb3_conther.study report studies/<name>.yml` redraws its tables from the CSVs.
