@@ -167,7 +167,7 @@ def stacked_linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None = Non
     :return: Shape (n, ..., out_features).
     """
     transposed = weight.transpose(1, 2)
-    if x.dim() == 3:  # the common case, without the reshapes (each op costs a few microseconds)
+    if x.dim() == 3:  # the common case, without the reshapes (fewer operator calls)
         return th.bmm(x, transposed) if bias is None else th.baddbmm(bias.unsqueeze(1), x, transposed)
     rows = x.reshape(x.shape[0], -1, x.shape[-1])
     out = th.bmm(rows, transposed) if bias is None else th.baddbmm(bias.unsqueeze(1), rows, transposed)
@@ -211,9 +211,10 @@ class StackedLinear(nn.Module):
         :param x: Shape (n_stack, ..., in_features).
         :return: Shape (n_stack, ..., out_features).
         """
-        if self.weight.shape[0] == 1:
-            return F.linear(x[0], self.weight[0], None if self.bias is None else self.bias[0]).unsqueeze(0)
-        return stacked_linear(x, self.weight, self.bias)
+        weight, bias = self.weight, self.bias
+        if weight.shape[0] == 1:  # squeeze rather than [0]: its backward is a view too, not a copy
+            return F.linear(x.squeeze(0), weight.squeeze(0), None if bias is None else bias.squeeze(0)).unsqueeze(0)
+        return stacked_linear(x, weight, bias)
 
 
 class StackedLayerNorm(nn.Module):
@@ -240,6 +241,8 @@ class StackedLayerNorm(nn.Module):
         :param x: Shape (n_stack, ..., d_model).
         :return: The same shape.
         """
+        if self.weight.shape[0] == 1:  # a stack of one: views, without the copies of unbind and stack
+            return F.layer_norm(x.squeeze(0), (self.d_model,), self.weight.squeeze(0), self.bias.squeeze(0), self.eps)[None]
         rows = zip(x.unbind(0), self.weight.unbind(0), self.bias.unbind(0), strict=True)
         return th.stack([F.layer_norm(row, (self.d_model,), weight, bias, self.eps) for row, weight, bias in rows])
 
@@ -450,5 +453,5 @@ class ContextTransformerExtractor(BaseFeaturesExtractor):
 
     def forward(self, observations: dict[str, th.Tensor]) -> th.Tensor:  # type: ignore[override]
         tokens = goal_tokens(observations)
-        encoded = self.encoder(tokens)[0]
+        encoded = self.encoder(tokens).squeeze(0)
         return th.cat([encoded, tokens[:, -1]], dim=-1) if self.concat_last_step else encoded
