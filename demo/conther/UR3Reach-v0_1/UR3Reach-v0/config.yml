@@ -1,0 +1,39 @@
+!!python/object/apply:collections.OrderedDict
+- - - batch_size
+    - 256
+  - - buffer_size
+    - 1000000
+  - - env_wrapper
+    - - sb3_conther.ContextWindowWrapper:
+          context_len: 6
+  - - gamma
+    - 0.98
+  - - gradient_steps
+    - 40
+  - - learning_rate
+    - 0.001
+  - - learning_starts
+    - 100
+  - - monitor_kwargs
+    - dict(info_keywords=('is_success',))
+  - - n_timesteps
+    - 62500
+  - - noise_std
+    - 0.2
+  - - noise_type
+    - normal
+  - - policy
+    - ContextTransformerPolicy
+  - - policy_kwargs
+    - dict(concat_last_step=True, net_arch=[256, 256, 256])
+  - - replay_buffer_class
+    - sb3_conther.ContextHerReplayBuffer
+  - - replay_buffer_kwargs
+    - dict(n_sampled_goal=4, goal_selection_strategy='future')
+  - - target_update
+    - episode
+  - - tau
+    - 0.05
+  - - train_freq
+    - - 1
+      - episode
