@@ -45,7 +45,10 @@ _OFFSCREEN_ADVICE = (
 #: the viewer's own attempt can end the Python process from C.
 _GLFW_PROBE = (
     "import sys, glfw\nglfw.ERROR_REPORTING = False\n"
-    "if not glfw.init():\n    sys.exit(glfw.get_error()[1].decode(errors='replace') or 'glfw.init() failed')"
+    "def fail(what):\n    sys.exit((glfw.get_error()[1] or b'').decode(errors='replace') or what)\n"
+    "glfw.init() or fail('glfw.init() failed')\n"
+    "glfw.window_hint(glfw.VISIBLE, 0)\n"  # an OpenGL window too: a display without GLX passes init alone
+    "glfw.create_window(1, 1, 'probe', None, None) or fail('no OpenGL window could be created')"
 )
 
 
@@ -64,7 +67,10 @@ def _check_display() -> None:
             "render_mode='human' opens a window, but this machine has no display (neither DISPLAY nor "
             f"WAYLAND_DISPLAY is set). {_OFFSCREEN_ADVICE}"
         )
-    probe = subprocess.run([sys.executable, "-c", _GLFW_PROBE], capture_output=True, text=True, timeout=120)
+    try:
+        probe = subprocess.run([sys.executable, "-c", _GLFW_PROBE], capture_output=True, text=True, timeout=30)
+    except subprocess.TimeoutExpired:  # a remote display that does not answer
+        probe = subprocess.CompletedProcess(_GLFW_PROBE, 1, "", "no answer from the display within 30 s")
     if probe.returncode != 0:
         said = probe.stderr.strip().splitlines()[-1:] or [f"exit code {probe.returncode}"]  # GLFW's own words
         display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")

@@ -3,7 +3,8 @@
     python -m sb3_conther.compare --env UR3Reach-v0 --seeds 0 1 2            # all five variants
     python -m sb3_conther.compare --env UR3Reach-v0 --variants conther_v1 --seeds 0 --progress
 
-Each run is ``zoo_plugin.py train`` with ``hyperparams/<variant>.yml`` in ``<out>/<variant>/seed_<s>``,
+Each run is rl_zoo3's ``train`` (``python -m sb3_conther train``) with ``hyperparams/<variant>.yml``
+in ``<out>/<variant>/seed_<s>``,
 as many in parallel as ``--jobs`` (default: the number of cores), each on one torch thread. A run
 that finished (its ``epochs.csv`` has every epoch, or it stopped solved, and its model is saved) is
 kept; a partial one continues from its last epoch checkpoint (``<run>/checkpoints``), so an
@@ -184,7 +185,7 @@ def run_one(
     should_stop: Callable[[], str | None] | None = None,
 ) -> str:
     """
-    Train (or continue, or keep) one run through ``zoo_plugin.py train``; say which.
+    Train (or continue, or keep) one run through rl_zoo3's ``train``; say which.
 
     :param should_stop: Polled twice a second while the run trains: a reason (a string) stops the
         training process and raises ``RunStopped`` (a study worker that lost its claim).

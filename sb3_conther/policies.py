@@ -84,7 +84,8 @@ class ContextCritic(BaseModel):
     The actor-loss passes (``all_q_forward``, ``q1_forward``) read the critic's parameters detached:
     the actor's gradient reaches the actions only, and no gradient of the critic's own parameters,
     which TD3 would discard, is computed; and the first head layer is split by input columns, so the
-    critic loss computes no gradient for the shared last-step and action columns.
+    critic loss computes no gradient with respect to the shared last-step and action inputs (their
+    weight columns still get theirs).
 
     One class serves SB3's two critic interfaces, which differ in the head's width and in what
     ``forward`` returns: with ``n_quantiles=None`` it is ``ContinuousCritic``'s (TD3, SAC: one value per

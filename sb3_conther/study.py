@@ -9,7 +9,7 @@
 A study file (``studies/*.yml``) names its runs; ``run`` queues every one of them that has not finished
 (not complete in the queue, and no CSV with all its epochs in the results), or those that ``--only``
 selects, and starts workers that take runs from the queue in the study's order. Each run is one
-``zoo_plugin.py train`` through :func:`sb3_conther.compare.run_one`, in
+rl_zoo3's ``train`` (``python -m sb3_conther``) through :func:`sb3_conther.compare.run_one`, in
 ``<runs>/<study>/<group>/<variant>/seed_<s>``, checkpointed at every epoch end; when it finishes, its
 ``epochs.csv`` is copied to ``<results>/<group>/<variant>/seed_<s>.csv`` (with a small ``.json`` of its
 compute), the files a study keeps in git.
@@ -134,7 +134,8 @@ class Study:
     def load(cls, path: str | Path) -> Study:
         """Read and check a study file; every mistake is reported with what to change."""
         path, root = Path(path), None
-        if not path.is_file() and path.parent == Path(".") and (STUDIES / f"{path.stem}.yml").is_file():
+        by_name = path.parent == Path(".") and path.suffix in ("", ".yml", ".yaml")
+        if not path.is_file() and by_name and (STUDIES / f"{path.stem}.yml").is_file():
             # A study shipped in the package, by name (`study run reach`): its paths start at the current folder.
             path, root = STUDIES / f"{path.stem}.yml", Path.cwd()
         if not path.is_file():
@@ -151,6 +152,8 @@ class Study:
                 raise ValueError(f"{path}: missing '{key}' (a study needs a name, a results folder and groups of runs)")
         if root is None:
             root = path.resolve().parent.parent  # studies/<file> -> the checkout; relative paths start there
+            if (root / "__init__.py").is_file():
+                root = Path.cwd()  # the installed package's own copy, given by its path: never write into it
         hyperparams = Path(spec.get("hyperparams", HYPERPARAMS))
         study = cls(
             name=str(spec["study"]),

@@ -89,8 +89,8 @@ def one_query_attention(q: th.Tensor, k: th.Tensor, v: th.Tensor, n_heads: int) 
     """
     Multi-head scaled dot-product attention of one query over ``length`` keys, any leading dimensions.
 
-    Per-head dot products by broadcasting are several times faster on CPU than (1 x head_dim) @
-    (head_dim x length) batched matmuls, forward and backward.
+    Per-head dot products by broadcasting, not (1 x head_dim) @ (head_dim x length) batched matmuls:
+    for one query the products are too small for a matmul kernel to pay off.
 
     :param q: Queries, shape (..., 1, d_model).
     :param k: Keys, shape (..., length, d_model).
@@ -139,8 +139,8 @@ def last_token_attention(h: th.Tensor, weight: th.Tensor, bias: th.Tensor, n_hea
     q_heads = q.view(n_stack, batch, n_heads, head_dim).transpose(1, 2).reshape(n_stack * n_heads, batch, head_dim)
     pulled = th.bmm(q_heads, w_k.reshape(n_stack * n_heads, head_dim, d_model)) * scale  # (n_stack*H, batch, d)
     tokens = h.reshape(n_stack * batch, length, d_model)
-    # Sample-major (n_stack * batch, H, d), read transposed: several times faster than a (d, H)-contiguous
-    # right-hand side for these small products.
+    # Sample-major (n_stack * batch, H, d), read transposed, rather than a (d, H)-contiguous right-hand
+    # side: the layout the CPU kernels handle best for these small products.
     by_sample = pulled.view(n_stack, n_heads, batch, d_model).transpose(1, 2).reshape(n_stack * batch, n_heads, d_model)
     weights = th.bmm(tokens, by_sample.transpose(1, 2)).softmax(dim=1)  # (n_stack * batch, length, H)
     averaged = th.bmm(weights.transpose(1, 2), tokens)  # (n_stack * batch, H, d)
@@ -221,8 +221,8 @@ class StackedLayerNorm(nn.Module):
     """
     ``n_stack`` independent ``nn.LayerNorm(d_model)``, weights of shape (n_stack, d_model).
 
-    Evaluated copy by copy: the CPU kernel of ``F.layer_norm`` with its affine map fused is faster than a
-    normalisation of the whole stack followed by a broadcast affine map, forward and backward.
+    Evaluated copy by copy, through ``F.layer_norm`` with its affine map fused, rather than one
+    normalisation of the whole stack followed by a broadcast affine map: one fused kernel per copy.
 
     :param n_stack: Number of copies.
     :param d_model: Normalised size (the last dimension).

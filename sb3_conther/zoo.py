@@ -165,9 +165,10 @@ def packaged_config(config: str, algo: str) -> str:
     """
     rl_zoo3's ``-conf`` value, understanding the names of the YAML files shipped in :data:`sb3_conther.data.HYPERPARAMS`.
 
-    An existing file is taken as it is, and so is a Python module name; a bare ``name`` or ``name.yml``
-    that is no file here is the package's ``name.yml``. rl_zoo3's default, ``<rl_zoo3>/hyperparams/<algo>.yml``,
-    becomes the package's ``conther_v1.yml`` for ``--algo conther``.
+    An existing file is taken as it is, and so is a Python module name; a bare ``name`` is ``name.yml``
+    here if there is one, else (like a bare ``name.yml`` that is no file here) the package's ``name.yml``.
+    rl_zoo3's default, ``<rl_zoo3>/hyperparams/<algo>.yml``, becomes the package's ``conther_v1.yml`` for
+    ``--algo conther``.
     """
     import rl_zoo3
 
@@ -177,7 +178,9 @@ def packaged_config(config: str, algo: str) -> str:
     zoo_root = Path(rl_zoo3.__file__).parent
     if algo == "conther" and path in (zoo_root / "hyperparams/conther.yml", zoo_root.parent / "hyperparams/conther.yml"):
         return str(HYPERPARAMS / "conther_v1.yml")
-    if path.parent == Path(".") and path.suffix in ("", ".yml", ".yaml"):
+    if path.parent == Path(".") and path.suffix in ("", ".yml", ".yaml") and not config.startswith("."):
+        if not path.suffix and Path(f"{config}.yml").is_file():
+            return f"{config}.yml"  # a file here comes first
         shipped = HYPERPARAMS / f"{path.stem}.yml"
         if shipped.is_file():
             return str(shipped)
@@ -397,7 +400,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     commands = _commands()
     if not args or args[0] not in commands:
         given = args[0] if args else "nothing"
-        raise SystemExit(f"zoo_plugin.py: the first argument must be one of {sorted(commands)}, got {given}.")
+        raise SystemExit(f"the first argument must be a command, one of {sorted(commands)}; got {given}.")
     command = args.pop(0)
     sys.argv = [f"zoo_plugin.py {command}", *args]
     commands[command]()

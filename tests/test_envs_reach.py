@@ -326,8 +326,8 @@ def test_human_render_without_a_display_raises_instead_of_ending_the_process() -
 def test_human_render_with_a_display_that_cannot_be_opened_raises() -> None:
     # A display number no X server listens on: GLFW cannot connect, and the env says so instead of dying.
     free = next(n for n in range(171, 300) if not Path(f"/tmp/.X11-unix/X{n}").exists())
-    env = {k: v for k, v in os.environ.items() if k != "WAYLAND_DISPLAY"} | {"DISPLAY": f":{free}"}
-    env.pop("MUJOCO_GL", None)
+    env = {k: v for k, v in os.environ.items() if k not in ("WAYLAND_DISPLAY", "XDG_SESSION_TYPE", "MUJOCO_GL")}
+    env |= {"DISPLAY": f":{free}", "PYGLFW_LIBRARY_VARIANT": "x11"}  # GLFW's X11 library, whose words are asserted
     result = subprocess.run([sys.executable, "-c", _HUMAN_SCRIPT], env=env, capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]  # the process survives
     assert f"RuntimeError: render_mode='human' opens a window, but the display ':{free}' cannot be opened" in result.stdout

@@ -22,8 +22,8 @@ def test_the_quick_start_runs_as_written(tmp_path: Path) -> None:
     )
     assert result.returncode == 0, result.stderr[-3000:]
     assert (tmp_path / "conther_reach.zip").is_file()
-    action = result.stdout.strip().splitlines()[-1]  # the last print: one 6-joint action in [-1, 1]
-    values = [float(v) for v in action.strip("[]").split()]
+    action = re.findall(r"\[([^\[\]]*)\]", result.stdout)[-1]  # the last print: one 6-joint action (numpy may wrap it)
+    values = [float(v) for v in action.split()]
     assert len(values) == 6 and all(-1.0 <= v <= 1.0 for v in values), action
 
 

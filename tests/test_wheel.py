@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -22,13 +23,17 @@ def run(command: list[str], cwd: Path, env: dict[str, str], timeout: float = 900
 def test_the_wheel_installed_alone_trains_from_another_folder(tmp_path: Path) -> None:
     env = {key: value for key, value in os.environ.items() if key not in ("PYTHONPATH", "VIRTUAL_ENV")}
     env.update(MUJOCO_GL="egl", OMP_NUM_THREADS="1")
+    # Built from a copy of the files git has (links kept as links): no stale build/ of the checkout gets in.
+    source = tmp_path / "source"
+    tracked = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    for name in filter(None, tracked.split("\0")):
+        if (ROOT / name).is_symlink() or (ROOT / name).is_file():
+            (source / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / name, source / name, follow_symlinks=False)
     built = tmp_path / "dist"
     # The build backend of this venv (setuptools): nothing is fetched to build.
-    run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", str(ROOT), "-w", str(built)],
-        ROOT,
-        env,
-    )
+    wheel_command = [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", str(source)]
+    run([*wheel_command, "-w", str(built)], source, env)
     (wheel,) = built.glob("sb3_conther-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     for shipped in (
@@ -42,8 +47,9 @@ def test_the_wheel_installed_alone_trains_from_another_folder(tmp_path: Path) ->
     venv = tmp_path / "venv"
     run([sys.executable, "-m", "venv", str(venv)], tmp_path, env)
     python = str(venv / "bin" / "python")
-    # torch first, the same release as here, as the README's set-up does; then the wheel and what it declares.
-    run([python, "-m", "pip", "install", "-q", f"torch=={torch.__version__.split('+')[0]}"], tmp_path, env)
+    # torch first, the same build as here (a local label such as +cpu included), as the README's set-up does;
+    # then the wheel and what it declares.
+    run([python, "-m", "pip", "install", "-q", f"torch=={torch.__version__}"], tmp_path, env)
     run([python, "-m", "pip", "install", "-q", str(wheel)], tmp_path, env)
     run([python, "-m", "pip", "check"], tmp_path, env)
 

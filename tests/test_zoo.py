@@ -258,3 +258,22 @@ def csv_rows(path: Path) -> list[dict[str, str]]:
 
     with open(path) as file:
         return list(csv.DictReader(file))
+
+
+def test_conf_names_a_shipped_file_unless_one_is_here(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import rl_zoo3
+
+    from sb3_conther.data import HYPERPARAMS
+    from sb3_conther.zoo import packaged_config
+
+    monkeypatch.chdir(tmp_path)
+    assert packaged_config("conther_v1", "conther") == str(HYPERPARAMS / "conther_v1.yml")
+    assert packaged_config("td3_her.yml", "td3") == str(HYPERPARAMS / "td3_her.yml")
+    default = str(Path(rl_zoo3.__file__).parent / "hyperparams" / "conther.yml")  # rl_zoo3's, with no -conf
+    assert packaged_config(default, "conther") == str(HYPERPARAMS / "conther_v1.yml")
+    (tmp_path / "conther_v1.yml").write_text("UR3Reach-v0: {}\n")
+    assert packaged_config("conther_v1", "conther") == "conther_v1.yml"  # a file here comes first
+    assert packaged_config("conther_v1.yml", "conther") == "conther_v1.yml"
+    assert packaged_config("my_module", "td3") == "my_module"  # a Python module name, as rl_zoo3 takes it
+    with pytest.raises(SystemExit, match=r"-conf conther_v9.yml: no such file here.*'conther_v1'"):
+        packaged_config("conther_v9.yml", "conther")

@@ -1,7 +1,8 @@
 <!--
   Universal Robots UR3 (CB3) with a Robotiq Hand-E gripper, built from primitive geoms.
 
-  Written for sb3_conther from public numbers (see the project's FACTS): UR3 standard DH
+  Written for sb3_conther from public numbers (Universal Robots' UR3 technical specifications and DH parameter
+  table, Robotiq's Hand-E manual): UR3 standard DH
   parameters laid out as body offsets the way MuJoCo Menagerie lays out its UR5e, masses
   per link, capsule radii per link, torque and speed limits. Inertias are those of solid
   cylinders of the link's mass, radius and length: close enough for a velocity-controlled
