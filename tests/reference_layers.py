@@ -202,17 +202,7 @@ class PerCriticContextCritic(BaseModel):
         share_features_extractor: bool = False,
         n_quantiles: int | None = None,
     ) -> None:
-        if share_features_extractor:
-            raise ValueError(
-                f"{type(self).__name__} gives every Q-network its own encoder; pass share_features_extractor=False."
-            )
-        if len(features_extractors) != n_critics:
-            raise ValueError(
-                f"{type(self).__name__} needs one features extractor per critic: got {len(features_extractors)} "
-                f"for n_critics={n_critics}."
-            )
-        if n_quantiles is not None and n_quantiles < 1:
-            raise ValueError(f"n_quantiles must be >= 1 (TQC's quantiles per critic) or None, got {n_quantiles}.")
+        # The arguments are checked by the package's ContextCritic, which the policies build; this is its reference.
         super().__init__(observation_space, action_space, normalize_images=normalize_images)
         # BaseModel sets features_extractor = None; there is none to share, so there is no such attribute.
         del self.features_extractor

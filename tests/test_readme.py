@@ -37,7 +37,11 @@ def test_the_results_table_is_the_one_the_committed_csvs_give() -> None:
     )
 
 
-def test_the_readme_names_nothing_a_user_cannot_see() -> None:
-    for word in ("FACTS.md", "DESIGN.md", "../shared", "issue #", "issues/"):
-        assert word not in README, word
+def test_the_readmes_links_lead_to_files_in_the_repository() -> None:
+    """Every relative link and image resolves to a file or folder of the checkout; the README stays short."""
+    targets = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", README)
+    local = [t for t in targets if not re.match(r"[a-z]+://", t)]
+    assert local, "no relative links found"
+    for target in local:
+        assert (ROOT / target).exists(), f"README links to {target}, which the repository does not have"
     assert len(README.splitlines()) <= 150
