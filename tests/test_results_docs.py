@@ -408,6 +408,20 @@ CLAIMS = [
             f"{mean_wall('trajectory', SINUSOID, 'td3_her'):.1f}",
         ],
     ),
+    Claim(
+        "and with delayed targets {} against {}: on seed 0 LayerNorm adds {} to {} points",
+        lambda: [
+            f"{decomposition_seed0('mlp_ln-paper-delayed')['success']:.3f}",
+            f"{decomposition_seed0('mlp-paper-delayed')['success']:.3f}",
+            *(
+                f"{gain:+.1f}"
+                for gain in sorted(
+                    100 * (decomposition_seed0(f"mlp_ln-{c}")["success"] - decomposition_seed0(f"mlp-{c}")["success"])
+                    for c in ("td3-delayed", "paper-episode", "paper-delayed")
+                )[::2]
+            ),
+        ],
+    ),
     # trajectory: UR3Spiral-v0
     Claim(
         "CONTHER-v1 {} and {}, TD3+HER {} and {} ({} and {} points)",
