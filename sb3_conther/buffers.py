@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import importlib
 import pickle
+import warnings
 from collections.abc import Callable
 from enum import Enum
 from typing import Any
@@ -12,11 +13,13 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.buffers import DictReplayBuffer
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 from stable_baselines3.her.goal_selection_strategy import GoalSelectionStrategy
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
+from sb3_conther import legacy
 from sb3_conther.wrappers import check_goal_space, window_len_of
 
 RelabelFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -52,6 +55,15 @@ class GoalStrategy(Enum):
             f"Unknown goal_selection_strategy {strategy!r}; use one of {[m.name.lower() for m in cls]} "
             "(a string, sb3_conther.GoalStrategy or SB3's GoalSelectionStrategy)."
         )
+
+
+def upstream_strategy(strategy: GoalStrategy) -> GoalSelectionStrategy:
+    """SB3's enum member for one of its own strategies; ``next`` is not SB3's, and never reaches its sampling."""
+    return (
+        GoalSelectionStrategy[strategy.name]
+        if strategy.name in GoalSelectionStrategy.__members__
+        else GoalSelectionStrategy.FUTURE
+    )
 
 
 def resolve_callable(path: str) -> Callable:
@@ -143,7 +155,8 @@ class ContextHerReplayBuffer(HerReplayBuffer):
             )
         window_space = observation_space
         step_space = self._step_space(observation_space) if self.window_len is not None else observation_space
-        # HerReplayBuffer only knows its own strategies: hand it one and keep ours.
+        #: This buffer's rule; HerReplayBuffer keeps its own enum in ``goal_selection_strategy``.
+        self.goal_strategy = strategy
         super().__init__(
             buffer_size,
             step_space,
@@ -154,10 +167,9 @@ class ContextHerReplayBuffer(HerReplayBuffer):
             optimize_memory_usage=optimize_memory_usage,
             handle_timeout_termination=handle_timeout_termination,
             n_sampled_goal=n_sampled_goal,
-            goal_selection_strategy=GoalSelectionStrategy.FUTURE,
+            goal_selection_strategy=upstream_strategy(strategy),
             copy_info_dict=copy_info_dict,
         )
-        self.goal_selection_strategy = strategy  # type: ignore[assignment]
         self.observation_space = window_space
         self.step_space = step_space
         self.windowed_keys = tuple(k for k in window_space.spaces if k != "achieved_goal") if self.window_len else ()
@@ -336,13 +348,14 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         Sample a batch of windows; the last ``her_ratio`` share of it is relabelled.
 
         Draws indices exactly as HerReplayBuffer.sample does (same random stream, real samples
-        first), but gathers the whole batch once and relabels the virtual rows in place.
+        first), but gathers the whole batch once and relabels the virtual rows in place. Point goals
+        without a window, under SB3's strategies, go through HerReplayBuffer.sample itself.
 
         :param batch_size: Number of transitions
         :param env: VecNormalize whose statistics normalise the windows, if any
         """
-        if self.window_len is None:
-            return super().sample(batch_size, env)
+        if self.window_len is None and self.goal_strategy is not GoalStrategy.NEXT and not self._has_rule():
+            return super().sample(batch_size, env)  # SB3's own relabelling, draw for draw
         is_valid = self.ep_length > 0
         if not np.any(is_valid):
             raise RuntimeError(
@@ -371,7 +384,7 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         rows: slice,
     ) -> np.ndarray:
         """Relabel the goals of ``rows`` (every window step, at t and t+1) towards one new target; return their rewards."""
-        new_target = self._sample_goals(batch_indices, env_indices)
+        new_target = self._new_targets(batch_indices, env_indices)
         n_rows = len(new_target)
         # Section II-B: the whole block of K+1 steps becomes one trajectory towards the new target.
         # The goals at t and at t+1 go through the rule in one call (one env_method round trip).
@@ -393,31 +406,10 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         rewards = self.env.env_method("compute_reward", achieved, next_goal, infos, indices=[0])[0]
         return np.asarray(rewards, dtype=np.float32)
 
-    def _get_real_samples(
-        self,
-        batch_indices: np.ndarray,
-        env_indices: np.ndarray,
-        env: VecNormalize | None = None,
-    ) -> DictReplayBufferSamples:
-        if self.window_len is None:
-            return super()._get_real_samples(batch_indices, env_indices, env)
-        obs, next_obs = self._windows(batch_indices, env_indices)
-        return self._samples(obs, next_obs, self.rewards[batch_indices, env_indices], batch_indices, env_indices, env)
-
-    def _get_virtual_samples(
-        self,
-        batch_indices: np.ndarray,
-        env_indices: np.ndarray,
-        env: VecNormalize | None = None,
-    ) -> DictReplayBufferSamples:
-        # Reached only without a window (sample() handles windows); a compound goal still needs its rule.
-        if self.window_len is None and self.relabel_goal is None and not self._env_has_relabel():
-            return super()._get_virtual_samples(batch_indices, env_indices, env)
-        obs, next_obs = self._windows(batch_indices, env_indices)
-        rewards = self._relabel_rows(obs, next_obs, batch_indices, env_indices, slice(None))
-        return self._samples(obs, next_obs, rewards, batch_indices, env_indices, env)
-
     # ------------------------------------------------------------------ relabelling
+    def _has_rule(self) -> bool:
+        return self.relabel_goal is not None or self._env_has_relabel()
+
     def _env_has_relabel(self) -> bool:
         # Asked once per env: has_attr walks the wrappers of a VecEnv.
         if self.env is None:
@@ -460,23 +452,12 @@ class ContextHerReplayBuffer(HerReplayBuffer):
             )
         return new_goal
 
-    def _sample_goals(self, batch_indices: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
-        ep_start = self.ep_start[batch_indices, env_indices]
-        ep_length = self.ep_length[batch_indices, env_indices]
-        current = (batch_indices - ep_start) % self.buffer_size
-        strategy = self.goal_selection_strategy
-        if strategy == GoalStrategy.FINAL:
-            chosen = ep_length - 1
-        elif strategy == GoalStrategy.FUTURE:
-            chosen = np.random.randint(current, ep_length)
-        elif strategy == GoalStrategy.EPISODE:
-            chosen = np.random.randint(0, ep_length)
-        elif strategy == GoalStrategy.NEXT:
-            # next_observations[t] holds the achieved goal of step t+1
-            chosen = current
-        else:
-            raise ValueError(f"Strategy {strategy} for sampling goals not supported.")
-        return self.next_observations["achieved_goal"][(ep_start + chosen) % self.buffer_size, env_indices]
+    def _new_targets(self, batch_indices: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
+        """The achieved goal each relabelled row is given: SB3's draw, or ``next``'s achieved goal of step t+1."""
+        if self.goal_strategy is not GoalStrategy.NEXT:
+            return self._sample_goals(batch_indices, env_indices)
+        # next_observations[t] holds the achieved goal of step t+1
+        return self.next_observations["achieved_goal"][batch_indices, env_indices]
 
     # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict[str, Any]:
@@ -485,6 +466,15 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         state["_env_relabel"] = None  # asked again of the env given to set_env
         return state
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        legacy.own_goal_strategy(state, GoalStrategy.parse, upstream_strategy)
+        super().__setstate__(state)
+
+
+def _stored_bytes(space: spaces.Dict, rows: int) -> int:
+    """Bytes of the observations and next observations a Dict buffer of ``rows`` rows allocates for ``space``."""
+    return 2 * rows * sum(int(np.prod(sub.shape)) * np.dtype(sub.dtype).itemsize for sub in space.spaces.values())
+
 
 def check_replay_buffer_class(buffer_class: type | None, observation_space: spaces.Space) -> None:
     """
@@ -492,7 +482,7 @@ def check_replay_buffer_class(buffer_class: type | None, observation_space: spac
 
     SB3's HerReplayBuffer relabels ``desired_goal`` with a single achieved goal, which cannot fill a
     window: left alone, the mismatch surfaces at the first gradient step as a torch shape error deep
-    inside ``HerReplayBuffer.sample``. Non-HER buffers and any ContextHerReplayBuffer pass.
+    inside ``HerReplayBuffer.sample``.
 
     :param buffer_class: The algorithm's ``replay_buffer_class`` (None: SB3 picks a non-HER buffer).
     :param observation_space: The algorithm's observation space.
@@ -503,9 +493,37 @@ def check_replay_buffer_class(buffer_class: type | None, observation_space: spac
         and not issubclass(buffer_class, ContextHerReplayBuffer)
         and window_len_of(observation_space) is not None
     ):
-        assert isinstance(observation_space, spaces.Dict)
         raise ValueError(
-            f"The observations carry a context window (desired_goal {observation_space['desired_goal'].shape}, "
-            f"achieved_goal {observation_space['achieved_goal'].shape}), which {buffer_class.__name__} cannot "
-            "relabel: use sb3_conther.ContextHerReplayBuffer as replay_buffer_class."
+            f"The observations carry a context window ({_goal_shapes(observation_space)}), which "
+            f"{buffer_class.__name__} cannot relabel: use sb3_conther.ContextHerReplayBuffer as replay_buffer_class."
         )
+
+
+def check_replay_buffer(model: Any) -> None:
+    """
+    Check a built algorithm's buffer against its observations, before it trains.
+
+    A plain HER buffer on windows is refused (:func:`check_replay_buffer_class`). SB3's DictReplayBuffer,
+    which an off-policy algorithm picks when ``replay_buffer_class`` is None, works on windows but stores
+    every one whole and relabels nothing: a warning gives its memory against ContextHerReplayBuffer's.
+    CONTHER calls this in ``learn``; for SB3's algorithms, whose policy is built with no look at the
+    buffer, ``EpochEvalCallback`` and the RL Zoo plugin call it when training starts.
+    """
+    buffer, space = getattr(model, "replay_buffer", None), model.observation_space
+    if buffer is None or window_len_of(space) is None:
+        return
+    check_replay_buffer_class(type(buffer), space)
+    if isinstance(buffer, DictReplayBuffer) and not isinstance(buffer, ContextHerReplayBuffer):
+        rows = buffer.buffer_size * buffer.n_envs
+        whole, steps = (_stored_bytes(s, rows) / 1e9 for s in (space, ContextHerReplayBuffer._step_space(space)))
+        warnings.warn(  # stacklevel 1: one warning per buffer, however many callers check it
+            f"{type(buffer).__name__} stores every context window whole ({_goal_shapes(space)}): {whole:.1f} GB of "
+            f"observations for {rows:,} steps, against {steps:.1f} GB in sb3_conther.ContextHerReplayBuffer, which "
+            "stores one step and rebuilds the windows; it also relabels nothing. Pass "
+            "replay_buffer_class=ContextHerReplayBuffer (n_sampled_goal=0 for no relabelling).",
+            stacklevel=1,
+        )
+
+
+def _goal_shapes(space: Any) -> str:
+    return f"desired_goal {space['desired_goal'].shape}, achieved_goal {space['achieved_goal'].shape}"

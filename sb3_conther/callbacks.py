@@ -22,6 +22,7 @@ from stable_baselines3.common.vec_env import (
 )
 
 from sb3_conther import legacy
+from sb3_conther.buffers import check_replay_buffer
 from sb3_conther.checkpoint import EnvsNotPicklable, latest_checkpoint, load_checkpoint, save_checkpoint
 from sb3_conther.wrappers import ContextWindowWrapper, window_len_of
 
@@ -117,6 +118,8 @@ class EpochEvalCallback(BaseCallback):
 
     # ------------------------------------------------------------------ set-up
     def _init_callback(self) -> None:
+        # SB3's TD3, SAC and TQC build their buffer with no hook before it: this is the first look at it.
+        check_replay_buffer(self.model)
         if self.eval_env is None:
             self.eval_env = self._make_eval_env()
         if self.log_path is None:

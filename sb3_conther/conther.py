@@ -23,6 +23,7 @@ from stable_baselines3.td3.policies import MlpPolicy, MultiInputPolicy, TD3Polic
 from torch.nn import functional as F
 
 from sb3_conther import legacy
+from sb3_conther.buffers import check_replay_buffer, check_replay_buffer_class
 from sb3_conther.mlp_policies import MLP_POLICY_ALIAS, MlpTD3Policy
 from sb3_conther.policies import POLICY_ALIAS, TransformerTD3Policy
 from sb3_conther.version import __version__
@@ -217,14 +218,9 @@ class CONTHER(TD3):
             self._setup_model()
 
     def _setup_model(self) -> None:
-        self._check_replay_buffer_class()
-        super()._setup_model()
-
-    def _check_replay_buffer_class(self) -> None:
-        # Imported here: the buffer module is another component, and may import this one's neighbours.
-        from sb3_conther.buffers import check_replay_buffer_class
-
+        # Before SB3 builds the buffer: a wrong class is refused with nothing allocated.
         check_replay_buffer_class(self.replay_buffer_class, self.observation_space)
+        super()._setup_model()
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         check_context_len(self.observation_space, env.observation_space)
@@ -288,7 +284,8 @@ class CONTHER(TD3):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfCONTHER:
-        # Only the default differs: TD3.learn names TensorBoard runs "TD3", and rl_zoo3 passes no name.
+        check_replay_buffer(self)
+        # The default name differs: TD3.learn names TensorBoard runs "TD3", and rl_zoo3 passes no name.
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,

@@ -15,6 +15,8 @@ state dict or checkpoint, in one place that the modules loading them call.
 - Epoch checkpoints: up to 0.3.0 each env was pickled whole rather than as its list of layers
   (:func:`checkpoint_layers`), and 0.2.0's callback state lacks the actor-loss terms
   (:func:`callback_state`).
+- Replay buffers pickled by 0.3.0 and older kept the buffer's own strategy in HerReplayBuffer's
+  attribute (:func:`own_goal_strategy`).
 """
 
 from __future__ import annotations
@@ -235,3 +237,10 @@ def callback_state(state: dict[str, Any], current: dict[str, Any]) -> dict[str, 
     A checkpoint of 0.2.0 has no ``_actor_terms``: the epoch it ends in logs them from the resumption on.
     """
     return {name: state.get(name, value) for name, value in current.items()}
+
+
+def own_goal_strategy(state: dict[str, Any], parse: Any, upstream: Any) -> None:
+    """0.3.0's ContextHerReplayBuffer kept its GoalStrategy in HerReplayBuffer's ``goal_selection_strategy``: split them."""
+    if "goal_strategy" not in state:
+        state["goal_strategy"] = parse(state["goal_selection_strategy"])
+        state["goal_selection_strategy"] = upstream(state["goal_strategy"])

@@ -28,8 +28,6 @@ from stable_baselines3.sac.policies import MultiInputPolicy as SACMultiInputPoli
 from stable_baselines3.td3.policies import MultiInputPolicy as TD3MultiInputPolicy
 from torch import nn
 
-from sb3_conther.buffers import check_replay_buffer_class
-from sb3_conther.policies import _algorithm_being_set_up
 from sb3_conther.wrappers import check_goal_space
 
 MLP_POLICY_ALIAS = "ContextMlpPolicy"
@@ -86,11 +84,8 @@ class MlpPolicyMixin(BasePolicy):
         super().__init__(observation_space, action_space, lr_schedule, **kwargs)  # type: ignore[call-arg]
 
     def _mlp_arguments(self, observation_space: Any, layer_norm: bool) -> None:
-        """Check the space and the algorithm's buffer, and record ``layer_norm`` (before ``nn.Module.__init__``)."""
+        """Check the space, and record ``layer_norm`` (before ``nn.Module.__init__``)."""
         check_goal_space(observation_space, what=f"{type(self).__name__}'s observation space")
-        algorithm = _algorithm_being_set_up()
-        if algorithm is not None:
-            check_replay_buffer_class(getattr(algorithm, "replay_buffer_class", None), observation_space)
         if not isinstance(layer_norm, bool):
             raise TypeError(f"layer_norm is True or False (LayerNorm after each hidden layer or not), got {layer_norm!r}.")
         self.layer_norm = layer_norm

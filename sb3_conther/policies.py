@@ -12,7 +12,6 @@ from __future__ import annotations
 import copy
 import functools
 import inspect
-import sys
 from typing import Any
 
 import torch as th
@@ -25,7 +24,6 @@ from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 
 from sb3_conther import legacy
-from sb3_conther.buffers import check_replay_buffer_class
 from sb3_conther.torch_layers import (
     ContextTransformerExtractor,
     StackedLinear,
@@ -134,8 +132,6 @@ class ContextCritic(BaseModel):
         if n_quantiles is not None and n_quantiles < 1:
             raise ValueError(f"n_quantiles must be >= 1 (TQC's quantiles per critic) or None, got {n_quantiles}.")
         super().__init__(observation_space, action_space, normalize_images=normalize_images)
-        # BaseModel sets features_extractor = None; there is none to share, so there is no such attribute.
-        del self.features_extractor
         self.share_features_extractor = False
         self.n_critics = n_critics
         self.n_quantiles = n_quantiles
@@ -260,30 +256,6 @@ class ContextCritic(BaseModel):
         return self._q_values(encoded, last_step, actions, first, frozen=True)[0]
 
 
-def _algorithm_being_set_up(depth: int = 8) -> Any:
-    """
-    The SB3 algorithm whose ``_setup_model`` is building this policy, if one is (else None).
-
-    ``OffPolicyAlgorithm._setup_model`` chooses the replay buffer class and then builds the policy,
-    passing it only spaces and a schedule; no hook lies between the two. A windowed space under SB3's
-    plain HerReplayBuffer would otherwise fail at the first gradient step, inside
-    ``HerReplayBuffer.sample`` (for SB3's TD3 and SAC and sb3-contrib's TQC alike: CONTHER checks in
-    its own ``_setup_model``). So the policy looks up the few frames to the algorithm that is
-    constructing it and checks its buffer class there, before any env step is taken.
-    """
-    from stable_baselines3.common.base_class import BaseAlgorithm
-
-    frame = sys._getframe(1)
-    for _ in range(depth):
-        frame = frame.f_back  # type: ignore[assignment]
-        if frame is None:
-            return None
-        owner = frame.f_locals.get("self")
-        if isinstance(owner, BaseAlgorithm):
-            return owner
-    return None
-
-
 class ContextPolicyMixin(BasePolicy):
     """
     What the context window changes in an SB3 actor-critic policy, written once for TD3, SAC and TQC.
@@ -348,9 +320,6 @@ class ContextPolicyMixin(BasePolicy):
             )
         legacy.drop_batched_critics(transformer, name)
         self.settings = TransformerSettings.from_kwargs(transformer, what=name)
-        algorithm = _algorithm_being_set_up()
-        if algorithm is not None:
-            check_replay_buffer_class(getattr(algorithm, "replay_buffer_class", None), observation_space)
         if optimizer_class is th.optim.Adam and not {"fused", "foreach"} & set(optimizer_kwargs or {}):
             # One fused kernel for all parameters instead of Adam's per-tensor Python loop: the same
             # update to float rounding, in fewer operator calls.

@@ -29,7 +29,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 import sb3_conther
 from sb3_conther import zoo_patches
-from sb3_conther.buffers import ContextHerReplayBuffer
+from sb3_conther.buffers import ContextHerReplayBuffer, check_replay_buffer
 from sb3_conther.callbacks import EpochEvalCallback
 from sb3_conther.conther import CONTHER
 from sb3_conther.data import HYPERPARAMS
@@ -277,6 +277,7 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
 
     # ------------------------------------------------------------------ training
     def learn(self, model: BaseAlgorithm) -> None:
+        check_replay_buffer(model)
         # The epoch metrics go next to the run's model and monitor files.
         for callback in self.callbacks:
             if not isinstance(callback, EpochEvalCallback):

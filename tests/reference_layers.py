@@ -204,8 +204,6 @@ class PerCriticContextCritic(BaseModel):
     ) -> None:
         # The arguments are checked by the package's ContextCritic, which the policies build; this is its reference.
         super().__init__(observation_space, action_space, normalize_images=normalize_images)
-        # BaseModel sets features_extractor = None; there is none to share, so there is no such attribute.
-        del self.features_extractor
         self.share_features_extractor = False
         self.n_critics = n_critics
         self.n_quantiles = n_quantiles

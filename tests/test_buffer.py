@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -309,9 +310,9 @@ def test_truncate_last_trajectory_after_reload(tmp_path: Any) -> None:
     assert buffer.timeouts[buffer.pos - 1, 0]
     seen = records(env)
     rows = np.arange(last_start, buffer.pos)
-    real = buffer._get_real_samples(rows, np.zeros_like(rows))
+    real, _ = buffer._windows(rows, np.zeros_like(rows))
     for i in range(len(rows)):
-        window = real.observations["observation"][i].numpy()
+        window = real["observation"][i]
         c, e, t = step_id(window)
         np.testing.assert_array_equal(window, seen[(c, e, t)]["observation"])
     np.random.seed(0)
@@ -506,3 +507,35 @@ def test_past_actions_observation_bounds_hold_the_padding_for_any_action_bounds(
     np.testing.assert_array_equal(env.observation_space["observation"].high[-1, 4:], [1.0, 1.0])
     with pytest.warns(UserWarning):  # SB3's note on the windows' shape, nothing about bounds
         check_env(env)
+
+
+def test_a_dict_buffer_on_windows_is_warned_about_with_its_memory_and_the_fix() -> None:
+    """SB3's default buffer on UR3Reach's windows (K=6): whole windows of float64, 1e6 steps, against one step each."""
+    import conther_envs  # noqa: F401  (registers UR3Reach-v0)
+    from sb3_conther import CONTHER
+    from sb3_conther.buffers import check_replay_buffer
+
+    env = ContextWindowWrapper(gym.make("UR3Reach-v0"), context_len=6)
+    space = env.observation_space
+    assert space["observation"].shape == (7, 63) and space["desired_goal"].shape == (7, 3)
+    # observation and next observation, float64: (7*63 + 7*3 + 3) values against (63 + 3 + 3) per step.
+    whole, steps = 2 * 8 * 1_000_000 * (7 * 63 + 7 * 3 + 3) / 1e9, 2 * 8 * 1_000_000 * (63 + 3 + 3) / 1e9
+    assert (round(whole, 1), round(steps, 1)) == (7.4, 1.1)
+    model = CONTHER("ContextTransformerPolicy", env, buffer_size=1_000_000, replay_buffer_class=None, device="cpu")
+    assert type(model.replay_buffer).__name__ == "DictReplayBuffer"  # built: the warning comes when training starts
+    expected = (
+        r"DictReplayBuffer stores every context window whole \(desired_goal \(7, 3\), achieved_goal \(3,\)\): "
+        rf"{whole:.1f} GB of observations for 1,000,000 steps, against {steps:.1f} GB in sb3_conther\.ContextHerReplayBuffer"
+        r".*Pass replay_buffer_class=ContextHerReplayBuffer"
+    )
+    with pytest.warns(UserWarning, match=expected):
+        check_replay_buffer(model)
+    with pytest.warns(UserWarning, match=expected):
+        model.learn(2)
+    # The context buffer and a window of one pass in silence.
+    for buffer_class, given in ((ContextHerReplayBuffer, env), (None, gym.make("UR3Reach-v0"))):
+        kwargs: dict[str, Any] = dict(replay_buffer_kwargs=dict(n_sampled_goal=0)) if buffer_class else {}
+        quiet = CONTHER("ContextTransformerPolicy", given, buffer_size=100, replay_buffer_class=buffer_class, **kwargs)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            check_replay_buffer(quiet)

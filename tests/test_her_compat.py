@@ -105,13 +105,13 @@ def test_every_strategy(strategy: Any) -> None:
     """Each strategy draws the new goal from its own part of the episode (next_observations' achieved goals)."""
     model = small(SAC, make_vec_env(bit_env(), 2), replay_buffer_kwargs=dict(goal_selection_strategy=strategy))
     parsed = GoalStrategy.parse(strategy)
-    assert model.replay_buffer.goal_selection_strategy == parsed
+    assert model.replay_buffer.goal_strategy == parsed
     model.learn(120)
     buffer = model.replay_buffer
     checked_batch(buffer, bit_env()())
     rows, columns = np.nonzero(buffer.ep_length[: buffer.pos] > 0)
     np.random.seed(2)
-    goals = buffer._sample_goals(rows, columns)
+    goals = buffer._new_targets(rows, columns)
     achieved = buffer.next_observations["achieved_goal"]
     for row, column, goal in zip(rows, columns, goals, strict=True):
         start, length = buffer.ep_start[row, column], buffer.ep_length[row, column]

@@ -16,6 +16,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from torch import nn
 
 from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper, MlpSACPolicy, MlpTD3Policy, MlpTQCPolicy
+from sb3_conther.buffers import check_replay_buffer
 from sb3_conther.mlp_policies import with_layer_norm
 from tests.counting_env import CountingGoalEnv
 from tests.goal_envs import HiddenVelocityPointEnv
@@ -210,7 +211,8 @@ def test_frame_stacking_relabels_whole_windows() -> None:
 def test_bad_layer_norm_and_buffer_are_refused_with_what_to_change() -> None:
     with pytest.raises(TypeError, match="layer_norm is True or False"):
         make_model("td3", None, policy_kwargs=dict(layer_norm="yes"))
+    td3 = TD3("ContextMlpPolicy", make_env(3), replay_buffer_class=HerReplayBuffer, **FAST)
     with pytest.raises(ValueError, match=r"use sb3_conther\.ContextHerReplayBuffer"):
-        TD3("ContextMlpPolicy", make_env(3), replay_buffer_class=HerReplayBuffer, **FAST)
+        check_replay_buffer(td3)  # SB3's TD3: when training starts (EpochEvalCallback and the zoo call it)
     with pytest.raises(ValueError, match=r"use sb3_conther\.ContextHerReplayBuffer"):
         CONTHER("ContextMlpPolicy", make_env(3), replay_buffer_class=HerReplayBuffer, **FAST)

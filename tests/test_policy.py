@@ -92,7 +92,7 @@ def test_every_network_has_its_own_encoder(policy_class: type[TransformerTD3Poli
     policy = make_policy(n_critics=3, policy_class=policy_class)
     for critic in (policy.critic, policy.critic_target):
         assert isinstance(critic, ContextCritic if policy_class is TransformerTD3Policy else ref.PerCriticContextCritic)
-        assert not hasattr(critic, "features_extractor")
+        assert critic.features_extractor is None  # BaseModel's attribute, unused: no encoder is shared
         rows = critic_rows(critic)
         assert len(rows) == 3 and all(rows)
         # every parameter of the layout belongs to exactly one Q-value

@@ -16,7 +16,14 @@ from sb3_contrib import TQC
 from stable_baselines3 import SAC, TD3, HerReplayBuffer
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from sb3_conther import ContextHerReplayBuffer, ContextWindowWrapper, TransformerSACPolicy, TransformerTQCPolicy
+from sb3_conther import (
+    ContextHerReplayBuffer,
+    ContextWindowWrapper,
+    EpochEvalCallback,
+    TransformerSACPolicy,
+    TransformerTQCPolicy,
+)
+from sb3_conther.buffers import check_replay_buffer
 from sb3_conther.policies import ContextCritic
 from sb3_conther.torch_layers import ContextTransformerExtractor
 from tests import reference_layers as ref
@@ -109,7 +116,7 @@ def test_every_network_has_its_own_encoder(algo: str, reference: bool) -> None:
     critic, target = policy.critic, policy.critic_target
     assert type(critic) is (ref.PerCriticContextCritic if reference else ContextCritic)
     for module in (critic, target):
-        assert not hasattr(module, "features_extractor")  # nothing shared, not even with the actor
+        assert module.features_extractor is None  # nothing shared, not even with the actor
     # No tensor is shared: actor, critic and target own distinct storage.
     pointers = [p.data_ptr() for module in (policy.actor, critic, target) for p in module.parameters()]
     assert len(pointers) == len(set(pointers))
@@ -301,13 +308,21 @@ def test_yaml_entries_build_models(algo: str) -> None:
 
 
 @pytest.mark.parametrize("algo_class", [SAC, TQC, TD3], ids=["sac", "tqc", "td3"])
-def test_windowed_space_with_plain_her_buffer_is_refused_at_construction(algo_class: type[BaseAlgorithm]) -> None:
+def test_windowed_space_with_plain_her_buffer_is_refused_before_training(algo_class: type[BaseAlgorithm], tmp_path) -> None:
     # Without the check this fails only at the first gradient step, inside HerReplayBuffer.sample
-    # ("Tensors must have same number of dimensions: got 3 and 2").
+    # ("Tensors must have same number of dimensions: got 3 and 2"). SB3's algorithms build their policy
+    # with no look at the buffer, so the refusal comes when training starts, before any env step.
     kwargs: dict[str, Any] = dict(FAST, replay_buffer_class=HerReplayBuffer)
     refused = r"desired_goal \(4, 2\).*HerReplayBuffer cannot relabel: use sb3_conther\.ContextHerReplayBuffer"
-    with pytest.raises(ValueError, match=refused):  # SB3's SAC writes use_sde into policy_kwargs: a copy each
-        algo_class("ContextTransformerPolicy", make_env(3), policy_kwargs=dict(SMALL), **kwargs)
+    model = algo_class("ContextTransformerPolicy", make_env(3), policy_kwargs=dict(SMALL), **kwargs)
+    with pytest.raises(ValueError, match=refused):
+        check_replay_buffer(model)
+    callback = EpochEvalCallback(
+        episodes_per_epoch=1, n_eval_episodes=1, log_path=str(tmp_path), eval_env=make_env(3), verbose=0
+    )
+    with pytest.raises(ValueError, match=refused):
+        model.learn(80, callback=callback)
+    assert model.num_timesteps == 0 and model.replay_buffer.size() == 0
     # Without a window the plain buffer is right, and trains (the same policy, a window of one).
     model = algo_class("ContextTransformerPolicy", make_env(None), policy_kwargs=dict(SMALL), **kwargs)
     model.learn(80)
