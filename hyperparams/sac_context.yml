@@ -29,7 +29,7 @@ UR3Reach-v0: &reach
   train_freq: [1, "episode"]
   gradient_steps: 40
   callback:
-    - sb3_conther.callbacks.EpochEvalCallback:
+    - sb3_conther.EpochEvalCallback:
         episodes_per_epoch: 50
         n_eval_episodes: 10
 

@@ -31,7 +31,7 @@ UR3Reach-v0: &reach
   noise_type: normal
   noise_std: 0.2
   callback:
-    - sb3_conther.callbacks.EpochEvalCallback:
+    - sb3_conther.EpochEvalCallback:
         episodes_per_epoch: 50
         n_eval_episodes: 10
 

@@ -23,11 +23,11 @@ from stable_baselines3.td3.policies import MlpPolicy, MultiInputPolicy, TD3Polic
 from torch.nn import functional as F
 
 from sb3_conther import legacy
-from sb3_conther.buffers import check_replay_buffer, check_replay_buffer_class
-from sb3_conther.mlp_policies import MLP_POLICY_ALIAS, MlpTD3Policy
-from sb3_conther.policies import POLICY_ALIAS, TransformerTD3Policy
+from sb3_conther.core.buffers import check_replay_buffer, check_replay_buffer_class
+from sb3_conther.core.mlp_policies import MLP_POLICY_ALIAS, MlpTD3Policy
+from sb3_conther.core.policies import POLICY_ALIAS, TransformerTD3Policy
+from sb3_conther.core.wrappers import window_len_of
 from sb3_conther.version import __version__
-from sb3_conther.wrappers import window_len_of
 
 SelfCONTHER = TypeVar("SelfCONTHER", bound="CONTHER")
 

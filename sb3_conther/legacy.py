@@ -15,13 +15,18 @@ state dict or checkpoint, in one place that the modules loading them call.
 - Epoch checkpoints: up to 0.3.0 each env was pickled whole rather than as its list of layers
   (:func:`checkpoint_layers`), and 0.2.0's callback state lacks the actor-loss terms
   (:func:`callback_state`).
+- Modules: up to 0.3.0 the package was one flat folder; zips and checkpoints pickled classes by
+  those module names (``sb3_conther.policies.TransformerTD3Policy``), which
+  :func:`alias_moved_modules` keeps importable.
 - Replay buffers pickled by 0.3.0 and older kept the buffer's own strategy in HerReplayBuffer's
   attribute (:func:`own_goal_strategy`).
 """
 
 from __future__ import annotations
 
+import importlib
 import re
+import sys
 import warnings
 from typing import Any
 
@@ -244,3 +249,25 @@ def own_goal_strategy(state: dict[str, Any], parse: Any, upstream: Any) -> None:
     if "goal_strategy" not in state:
         state["goal_strategy"] = parse(state["goal_selection_strategy"])
         state["goal_selection_strategy"] = upstream(state["goal_strategy"])
+
+
+#: 0.3.0's flat modules whose classes older files pickled (policies, buffers, wrappers, settings), and where they live now.
+MOVED_MODULES = {
+    "sb3_conther.wrappers": "sb3_conther.core.wrappers",
+    "sb3_conther.buffers": "sb3_conther.core.buffers",
+    "sb3_conther.torch_layers": "sb3_conther.core.layers",
+    "sb3_conther.policies": "sb3_conther.core.policies",
+    "sb3_conther.sac_policies": "sb3_conther.core.policies",
+    "sb3_conther.mlp_policies": "sb3_conther.core.mlp_policies",
+    "sb3_conther.callbacks": "sb3_conther.protocol.callbacks",
+    "sb3_conther.checkpoint": "sb3_conther.protocol.checkpoint",
+}
+
+
+def alias_moved_modules() -> None:
+    """Let ``import sb3_conther.policies`` (and the others moved) find the module its classes moved to, as unpickling does.
+
+    The package imports every one of them anyway, so the aliases cost no import.
+    """
+    for old, new in MOVED_MODULES.items():
+        sys.modules.setdefault(old, importlib.import_module(new))

@@ -1,7 +1,7 @@
 """
 The per-module reference of the context networks: sb3_conther 0.3.0's one module per encoder and per critic.
 
-The package evaluates every encoder as a stack (``sb3_conther.torch_layers``: the actor's a stack of
+The package evaluates every encoder as a stack (``sb3_conther.core.layers``: the actor's a stack of
 one, the critics' one stack of ``n_critics``). This module keeps the straightforward form that the
 stack replaced, so that the tests can compare the package against it: ``GRUGate``, ``TrXLIBlock`` and
 ``TrXLIEncoder`` on plain ``nn.Linear`` and ``nn.LayerNorm`` (0.3.0's code for the actor),
@@ -28,14 +28,19 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_conther import legacy
-from sb3_conther.policies import ContextCritic, TransformerTD3Policy, actor_reads
-from sb3_conther.sac_policies import TransformerSACPolicy, TransformerTQCPolicy
-from sb3_conther.torch_layers import (
+from sb3_conther.core.layers import (
     TransformerSettings,
     goal_tokens,
     last_token_attention,
     one_query_attention,
     window_shape,
+)
+from sb3_conther.core.policies import (
+    ContextCritic,
+    TransformerSACPolicy,
+    TransformerTD3Policy,
+    TransformerTQCPolicy,
+    actor_reads,
 )
 
 

@@ -358,7 +358,7 @@ def test_bad_arguments() -> None:
     with pytest.raises(ValueError, match="pickled"):
         make(relabel_goal=lambda g, a: g)
     with pytest.raises(ValueError, match="could not be imported"):
-        make(relabel_goal="sb3_conther.buffers:no_such_rule")
+        make(relabel_goal="sb3_conther.core.buffers:no_such_rule")
     with pytest.raises(ValueError, match=">= 0"):
         make(n_sampled_goal=-1)
     with pytest.raises(ValueError, match="ContextWindowWrapper"):
@@ -513,7 +513,7 @@ def test_a_dict_buffer_on_windows_is_warned_about_with_its_memory_and_the_fix() 
     """SB3's default buffer on UR3Reach's windows (K=6): whole windows of float64, 1e6 steps, against one step each."""
     import conther_envs  # noqa: F401  (registers UR3Reach-v0)
     from sb3_conther import CONTHER
-    from sb3_conther.buffers import check_replay_buffer
+    from sb3_conther.core.buffers import check_replay_buffer
 
     env = ContextWindowWrapper(gym.make("UR3Reach-v0"), context_len=6)
     space = env.observation_space

@@ -12,7 +12,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
 import conther_envs  # noqa: F401
 from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper
-from sb3_conther.callbacks import EpochEvalCallback
+from sb3_conther.protocol.callbacks import EpochEvalCallback
 
 SMALL = dict(d_model=16, n_heads=2, n_layers=1, ff_dim=32, net_arch=[32, 32])
 

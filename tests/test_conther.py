@@ -18,10 +18,10 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.noise import NormalActionNoise
 
-from sb3_conther.buffers import ContextHerReplayBuffer
 from sb3_conther.conther import CONTHER
-from sb3_conther.policies import ContextCritic, TransformerTD3Policy, register_policy_aliases
-from sb3_conther.wrappers import ContextWindowWrapper
+from sb3_conther.core.buffers import ContextHerReplayBuffer
+from sb3_conther.core.policies import ContextCritic, TransformerTD3Policy, register_policy_aliases
+from sb3_conther.core.wrappers import ContextWindowWrapper
 from tests.goal_envs import HiddenVelocityPointEnv
 from tests.reference_layers import per_critic_layout
 
@@ -128,9 +128,9 @@ def test_save_then_load_in_a_fresh_process_gives_the_same_actions(tmp_path: path
     actions, _ = model.predict(obs, deterministic=True)
     script = f"""
 import numpy as np
-from sb3_conther.buffers import ContextHerReplayBuffer
+from sb3_conther.core.buffers import ContextHerReplayBuffer
 from sb3_conther.conther import CONTHER
-from sb3_conther.wrappers import ContextWindowWrapper
+from sb3_conther.core.wrappers import ContextWindowWrapper
 from tests.goal_envs import HiddenVelocityPointEnv
 from tests.reference_layers import per_critic_layout
 model = CONTHER.load({str(tmp_path / "model.zip")!r}, env=ContextWindowWrapper(HiddenVelocityPointEnv(), 3), device="cpu")

@@ -27,8 +27,8 @@ def test_api_docs_build_without_warnings(tmp_path: Path) -> None:
     assert 'id="sb3_conther.conther.CONTHER"' in algorithm
     assert "target_update" in algorithm
     buffer = (tmp_path / "buffer.html").read_text(encoding="utf-8")
-    assert 'id="sb3_conther.buffers.ContextHerReplayBuffer"' in buffer
-    assert 'id="sb3_conther.wrappers.ContextWindowWrapper"' in buffer
+    assert 'id="sb3_conther.core.buffers.ContextHerReplayBuffer"' in buffer
+    assert 'id="sb3_conther.core.wrappers.ContextWindowWrapper"' in buffer
     # The tasks' Markdown cards come out as tables, not as reST line blocks.
     tasks = (tmp_path / "tasks.html").read_text(encoding="utf-8")
     assert 'id="conther_envs.reach.UR3ReachEnv"' in tasks

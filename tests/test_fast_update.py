@@ -15,9 +15,9 @@ from stable_baselines3.common.logger import configure
 from torch import nn
 
 from sb3_conther.conther import CONTHER
-from sb3_conther.policies import ContextCritic, TransformerTD3Policy
-from sb3_conther.torch_layers import StackedLinear, TransformerSettings, TrXLIEncoder
-from sb3_conther.wrappers import ContextWindowWrapper
+from sb3_conther.core.layers import StackedLinear, TransformerSettings, TrXLIEncoder
+from sb3_conther.core.policies import ContextCritic, TransformerTD3Policy
+from sb3_conther.core.wrappers import ContextWindowWrapper
 from tests import reference_layers as ref
 from tests.goal_envs import HiddenVelocityPointEnv
 

@@ -16,8 +16,8 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from torch import nn
 
 from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper, MlpSACPolicy, MlpTD3Policy, MlpTQCPolicy
-from sb3_conther.buffers import check_replay_buffer
-from sb3_conther.mlp_policies import with_layer_norm
+from sb3_conther.core.buffers import check_replay_buffer
+from sb3_conther.core.mlp_policies import with_layer_norm
 from tests.counting_env import CountingGoalEnv
 from tests.goal_envs import HiddenVelocityPointEnv
 
@@ -136,7 +136,7 @@ import torch as th
 from sb3_contrib import TQC
 from stable_baselines3 import SAC, TD3
 from sb3_conther import CONTHER
-from sb3_conther.wrappers import ContextWindowWrapper
+from sb3_conther.core.wrappers import ContextWindowWrapper
 from tests.goal_envs import HiddenVelocityPointEnv
 th.set_num_threads({th.get_num_threads()})  # as in this process: the same reductions, the same rounding
 env = HiddenVelocityPointEnv() if {context_len!r} is None else ContextWindowWrapper(HiddenVelocityPointEnv(), {context_len!r})

@@ -13,9 +13,9 @@ from gymnasium import spaces
 from stable_baselines3 import DDPG, TD3
 from torch.nn import functional as F
 
-from sb3_conther.policies import ContextCritic, TransformerTD3Policy, register_policy_aliases
-from sb3_conther.torch_layers import ContextTransformerExtractor, GRUGate, TransformerSettings, TrXLIEncoder
-from sb3_conther.wrappers import ContextWindowWrapper
+from sb3_conther.core.layers import ContextTransformerExtractor, GRUGate, TransformerSettings, TrXLIEncoder
+from sb3_conther.core.policies import ContextCritic, TransformerTD3Policy, register_policy_aliases
+from sb3_conther.core.wrappers import ContextWindowWrapper
 from tests import reference_layers as ref
 from tests.goal_envs import HiddenVelocityPointEnv
 

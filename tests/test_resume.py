@@ -137,7 +137,7 @@ def test_a_gymnasium_mujoco_env_comes_back_from_a_checkpoint_with_its_state(tmp_
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from sb3_conther.checkpoint import load_checkpoint, save_checkpoint
+    from sb3_conther.protocol.checkpoint import load_checkpoint, save_checkpoint
 
     env = DummyVecEnv([lambda: Monitor(gym.make("Reacher-v5"))])
     model = TD3("MlpPolicy", env, learning_starts=20, buffer_size=500, policy_kwargs=dict(net_arch=[16]), seed=1)
@@ -162,7 +162,7 @@ import numpy as np
 from stable_baselines3 import TD3
 from stable_baselines3.common.vec_env import DummyVecEnv
 import conther_envs
-from sb3_conther.checkpoint import load_checkpoint, save_checkpoint
+from sb3_conther.protocol.checkpoint import load_checkpoint, save_checkpoint
 
 for name in ("Reacher-v5", "UR3Reach-v0"):
     env = DummyVecEnv([lambda: gym.make(name, render_mode="rgb_array", width=96, height=64)])

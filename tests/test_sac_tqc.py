@@ -23,9 +23,9 @@ from sb3_conther import (
     TransformerSACPolicy,
     TransformerTQCPolicy,
 )
-from sb3_conther.buffers import check_replay_buffer
-from sb3_conther.policies import ContextCritic
-from sb3_conther.torch_layers import ContextTransformerExtractor
+from sb3_conther.core.buffers import check_replay_buffer
+from sb3_conther.core.layers import ContextTransformerExtractor
+from sb3_conther.core.policies import ContextCritic
 from tests import reference_layers as ref
 from tests.goal_envs import HiddenVelocityPointEnv
 
@@ -185,7 +185,7 @@ def test_save_and_load_in_a_fresh_process(algo: str, tmp_path: pathlib.Path) -> 
 import numpy as np
 import sb3_conther
 from {module} import {name}
-from sb3_conther.wrappers import ContextWindowWrapper
+from sb3_conther.core.wrappers import ContextWindowWrapper
 from tests import reference_layers as ref
 from tests.goal_envs import HiddenVelocityPointEnv
 model = {name}.load({str(tmp_path / "model.zip")!r}, env=ContextWindowWrapper(HiddenVelocityPointEnv(), 3), device="cpu")
@@ -269,7 +269,7 @@ def test_yaml_entries_build_models(algo: str) -> None:
     from rl_zoo3.utils import get_callback_list, get_wrapper_class
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from sb3_conther.callbacks import EpochEvalCallback
+    from sb3_conther.protocol.callbacks import EpochEvalCallback
     from sb3_conther.zoo import _resolve_buffer_class, register
 
     register()

@@ -479,7 +479,7 @@ def test_status_before_any_run_stores_nothing_and_live_beats_keep_the_run(tmp_pa
     claim = queue.claim("w:1")
     assert claim is not None
     # At the smallest grace allowed (two heartbeats) a live worker keeps its run: never lost while it beats.
-    from sb3_conther.run_queue import Heartbeat
+    from sb3_conther.experiments.run_queue import Heartbeat
 
     beats = Heartbeat(queue, claim)
     try:

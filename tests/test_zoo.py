@@ -243,7 +243,7 @@ def test_epoch_metrics_are_the_papers(tmp_path: Any) -> None:
 @pytest.mark.parametrize("launcher", [["-m", "sb3_conther"], ["-m", "sb3_conther.zoo"]])
 def test_the_zoo_command_trains_from_any_folder(tmp_path: Path, launcher: list[str]) -> None:
     """`python -m sb3_conther train ...` (and the `sb3-conther-zoo` script, the same main) outside the checkout."""
-    callback = "callback:[{'sb3_conther.callbacks.EpochEvalCallback': dict(episodes_per_epoch=2, n_eval_episodes=1)}]"
+    callback = "callback:[{'sb3_conther.EpochEvalCallback': dict(episodes_per_epoch=2, n_eval_episodes=1)}]"
     command = [sys.executable, *launcher, "train", "--algo", "conther", "--env", "UR3Reach-v0"]
     command += ["-conf", str(HYPERPARAMS / "conther_v1.yml"), "-n", "100", "-f", "logs", "--eval-freq", "-1", "--seed", "0"]
     command += ["--hyperparams", "learning_starts:50", "gradient_steps:2", "batch_size:32", callback]

@@ -1,4 +1,4 @@
-"""The writes into rl_zoo3 (sb3_conther.zoo_patches): each still fits rl_zoo3, and trial reloads keep the variant."""
+"""The writes into rl_zoo3 (sb3_conther.zoo.patches): each still fits rl_zoo3, and trial reloads keep the variant."""
 
 from __future__ import annotations
 
@@ -20,8 +20,9 @@ import rl_zoo3.utils
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import conther_envs  # noqa: F401
-from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper, zoo_patches
-from sb3_conther.wrappers import window_len_of
+from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper
+from sb3_conther.zoo import patches as zoo_patches
+from sb3_conther.core.wrappers import window_len_of
 from sb3_conther.zoo import ContextExperimentManager, register, sample_context_params
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -122,7 +123,7 @@ def test_tensorboard_through_the_zoo_holds_the_epoch_metrics(tmp_path: Path) -> 
     """`--tensorboard-log`: a run named CONTHER_1 whose event file has the epoch metrics, equal to epochs.csv."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    callback = "callback:[{'sb3_conther.callbacks.EpochEvalCallback': dict(episodes_per_epoch=1, n_eval_episodes=1)}]"
+    callback = "callback:[{'sb3_conther.protocol.callbacks.EpochEvalCallback': dict(episodes_per_epoch=1, n_eval_episodes=1)}]"
     policy = "policy_kwargs:dict(concat_last_step=True, d_model=16, ff_dim=16, net_arch=[16])"
     logs, board = tmp_path / "logs", tmp_path / "tb"
     command = [sys.executable, str(ROOT / "zoo_plugin.py"), "train", "--algo", "conther", "--env", "UR3Reach-v0"]

@@ -9,7 +9,7 @@ are fixed then). ``main()`` is what ``zoo_plugin.py`` calls::
 
 YAML files name sb3_conther's classes by dotted path (``sb3_conther.ContextHerReplayBuffer``), which
 rl_zoo3 resolves itself; the few writes into rl_zoo3 that remain are all in
-:mod:`sb3_conther.zoo_patches`.
+:mod:`sb3_conther.zoo.patches`.
 """
 
 from __future__ import annotations
@@ -28,12 +28,13 @@ import optuna
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 import sb3_conther
-from sb3_conther import zoo_patches
-from sb3_conther.buffers import ContextHerReplayBuffer, check_replay_buffer
-from sb3_conther.callbacks import EpochEvalCallback
 from sb3_conther.conther import CONTHER
+from sb3_conther.core.buffers import ContextHerReplayBuffer, check_replay_buffer
+from sb3_conther.core.policies import POLICY_ALIAS
+from sb3_conther.core.wrappers import window_len_of
 from sb3_conther.data import HYPERPARAMS
-from sb3_conther.wrappers import window_len_of
+from sb3_conther.protocol.callbacks import EpochEvalCallback
+from sb3_conther.zoo import patches as zoo_patches
 
 CONTEXT_LENS = (2, 4, 6, 8, 10)
 #: CONTHER's own constructor arguments; a YAML run with ``--algo td3`` (or ddpg) leaves them out.
@@ -48,7 +49,7 @@ NESTED_KEYS = ("policy_kwargs", "replay_buffer_kwargs")
 
 
 def register(command: str | None = None) -> None:
-    """Make ``--algo conther`` and the context YAMLs work in rl_zoo3 for ``command`` (see :mod:`sb3_conther.zoo_patches`)."""
+    """Make ``--algo conther`` and the context YAMLs work in rl_zoo3 for ``command`` (see :mod:`sb3_conther.zoo.patches`)."""
     import conther_envs  # noqa: F401  (registers the UR3 envs; --gym-packages conther_envs does the same)
 
     plugin = zoo_patches.Plugin(CONTHER, ContextExperimentManager, convert_context_params, TRANSFORMER_KEYS)
@@ -150,8 +151,6 @@ def _resolve_buffer_class(value: Any) -> Any:
 
 def _uses_context(hyperparams: dict[str, Any]) -> bool:
     """Whether a YAML entry (after rl_zoo3's pre-processing) uses sb3_conther's policy or buffer."""
-    from sb3_conther.policies import POLICY_ALIAS
-
     policy = hyperparams.get("policy", "")
     buffer_class = hyperparams.get("replay_buffer_class")
     return (
@@ -405,11 +404,3 @@ def main(argv: Sequence[str] | None = None) -> None:
     command = args.pop(0)
     sys.argv = [f"zoo_plugin.py {command}", *args]
     commands[command]()
-
-
-if __name__ == "__main__":
-    # `python -m sb3_conther.zoo ...` runs this file as __main__: hand over to the imported module, whose
-    # classes are the ones pickled by name (the same as `python -m sb3_conther ...`).
-    import sb3_conther.zoo
-
-    sb3_conther.zoo.main()

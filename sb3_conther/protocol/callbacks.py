@@ -22,9 +22,9 @@ from stable_baselines3.common.vec_env import (
 )
 
 from sb3_conther import legacy
-from sb3_conther.buffers import check_replay_buffer
-from sb3_conther.checkpoint import EnvsNotPicklable, latest_checkpoint, load_checkpoint, save_checkpoint
-from sb3_conther.wrappers import ContextWindowWrapper, window_len_of
+from sb3_conther.core.buffers import check_replay_buffer
+from sb3_conther.core.wrappers import ContextWindowWrapper, window_len_of
+from sb3_conther.protocol.checkpoint import EnvsNotPicklable, latest_checkpoint, load_checkpoint, save_checkpoint
 
 #: Columns of ``epochs.csv``, one row per epoch.
 EPOCH_FIELDS = (
@@ -63,7 +63,7 @@ class EpochEvalCallback(BaseCallback):
     The validation env is built from the training env's spec, with the same context window, so it
     needs no YAML of its own.
 
-    With ``checkpoint_dir`` set, every epoch ends with a checkpoint there (:mod:`sb3_conther.checkpoint`:
+    With ``checkpoint_dir`` set, every epoch ends with a checkpoint there (:mod:`sb3_conther.protocol.checkpoint`:
     networks, optimisers, replay buffer, envs, random states, this callback's state), written
     atomically; a run started again with the same ``checkpoint_dir`` continues from the last whole
     checkpoint and gives the epochs of an uninterrupted run. The checkpoints are deleted when the run
@@ -146,7 +146,7 @@ class EpochEvalCallback(BaseCallback):
                 f"EpochEvalCallback: this run has {left} env steps left, fewer than the {episodes_to_go} episodes of "
                 f"{steps} steps ({episodes_to_go * steps} steps) the next epoch needs: it will validate nothing and "
                 "write no epoch (epochs.csv, epoch/* metrics). Raise the budget (rl_zoo3's -n) or shorten the epochs "
-                "with episodes_per_epoch (rl_zoo3: --hyperparams \"callback:[{'sb3_conther.callbacks.EpochEvalCallback': "
+                "with episodes_per_epoch (rl_zoo3: --hyperparams \"callback:[{'sb3_conther.EpochEvalCallback': "
                 'dict(episodes_per_epoch=2)}]").',
                 stacklevel=2,
             )

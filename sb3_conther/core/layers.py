@@ -20,7 +20,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_conther import legacy
-from sb3_conther.wrappers import check_goal_space, window_len_of
+from sb3_conther.core.wrappers import check_goal_space, window_len_of
 
 
 @dataclass(frozen=True)
@@ -399,7 +399,7 @@ def window_shape(observation_space: spaces.Space, what: str = "ContextTransforme
             f"{what} needs 'observation' and 'desired_goal' both of shape (dim,) (no window) or both (K+1, dim) "
             f"(a ContextWindowWrapper window), got {shapes}."
         )
-    if window_len_of(space) is None:  # the one definition of a window (sb3_conther.wrappers)
+    if window_len_of(space) is None:  # the one definition of a window (sb3_conther.core.wrappers)
         return 1, obs_space.shape[0], goal_space.shape[0]
     if obs_space.shape[0] != goal_space.shape[0]:
         raise ValueError(

@@ -4,7 +4,7 @@ Context Transformer policies: an actor and critics that each read the context wi
 The parts that do not depend on the algorithm live here once: ``ContextCritic`` (one encoder per
 Q-network, TD3/SAC's twin Q-values or TQC's quantiles, evaluated as one stack) and
 ``ContextPolicyMixin`` (settings, checks, critic construction, saving). ``TransformerTD3Policy`` is the
-TD3 / CONTHER policy; the SAC and TQC ones are in ``sb3_conther.sac_policies``.
+TD3 / CONTHER policy, ``TransformerSACPolicy`` and ``TransformerTQCPolicy`` SAC's and TQC's.
 """
 
 from __future__ import annotations
@@ -16,15 +16,19 @@ from typing import Any
 
 import torch as th
 from gymnasium import spaces
+from sb3_contrib import TQC
+from sb3_contrib.tqc.policies import TQCPolicy
+from stable_baselines3 import DDPG, SAC, TD3
 from stable_baselines3.common.policies import BaseModel, BasePolicy
 from stable_baselines3.common.preprocessing import get_action_dim, preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, create_mlp
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from stable_baselines3.sac.policies import SACPolicy
 from stable_baselines3.td3.policies import TD3Policy
 from torch import nn
 
 from sb3_conther import legacy
-from sb3_conther.torch_layers import (
+from sb3_conther.core.layers import (
     ContextTransformerExtractor,
     StackedLinear,
     TransformerSettings,
@@ -32,7 +36,7 @@ from sb3_conther.torch_layers import (
     goal_tokens,
     stacked_linear,
 )
-from sb3_conther.wrappers import check_goal_space
+from sb3_conther.core.wrappers import check_goal_space
 
 POLICY_ALIAS = "ContextTransformerPolicy"
 
@@ -392,17 +396,53 @@ class TransformerTD3Policy(ContextPolicyMixin, TD3Policy):  # type: ignore[misc]
     critic_target: ContextCritic  # type: ignore[assignment]
 
 
+# make_critic returns a ContextCritic, not a ContinuousCritic (an encoder per network).
+class TransformerSACPolicy(ContextPolicyMixin, SACPolicy):  # type: ignore[misc]
+    """
+    Context Transformer policy for SAC (alias ``"ContextTransformerPolicy"`` once ``sb3_conther`` is imported).
+
+    The actor is SAC's squashed Gaussian (tanh of a diagonal Gaussian) reading the window through its own
+    ``ContextTransformerExtractor``; each of the ``n_critics`` Q-networks has its own encoder and head,
+    the action joining at the head's input (``ContextCritic``), as in ``TransformerTD3Policy``. gSDE
+    (``use_sde=True``) is not supported. SAC's actor loss reads the critic through ``forward``; the
+    critics then encode without gradients (``actor_reads``), which upstream's would compute and discard.
+
+    A windowed space needs ``replay_buffer_class=ContextHerReplayBuffer``: SB3's ``HerReplayBuffer``
+    cannot relabel windows, and is refused, with what to use, when training starts
+    (``sb3_conther.core.buffers.check_replay_buffer``).
+
+    Its arguments are ``ContextPolicyMixin``'s: the spaces, the schedule, ``net_arch`` (default
+    ``[256, 256, 256]``, as for TD3), the optimizer (fused Adam by default), the transformer's settings
+    by name, and SB3's ``SACPolicy`` arguments (``use_sde`` must be False).
+    """
+
+    critic: ContextCritic  # type: ignore[assignment]
+    critic_target: ContextCritic  # type: ignore[assignment]
+
+
+# make_critic returns a ContextCritic(n_quantiles=...), not sb3-contrib's Critic (an encoder per network).
+class TransformerTQCPolicy(ContextPolicyMixin, TQCPolicy):  # type: ignore[misc]
+    """
+    Context Transformer policy for TQC (alias ``"ContextTransformerPolicy"`` once ``sb3_conther`` is imported).
+
+    As ``TransformerSACPolicy``, with TQC's quantile critics: each of the ``n_critics`` networks has its
+    own encoder and a head of ``n_quantiles`` outputs (``ContextCritic(n_quantiles=...)``), and
+    ``forward`` returns TQC's (batch, n_critics, n_quantiles) tensor. gSDE is not supported.
+
+    Its arguments are ``ContextPolicyMixin``'s, with sb3-contrib's ``TQCPolicy`` arguments
+    (``n_quantiles``: quantiles per critic network; ``use_sde`` must be False).
+    """
+
+    critic: ContextCritic  # type: ignore[assignment]
+    critic_target: ContextCritic  # type: ignore[assignment]
+
+
 def register_policy_aliases() -> None:
     """
     Make ``"ContextTransformerPolicy"`` name the context policy of SB3's TD3, DDPG and SAC and sb3-contrib's TQC.
 
     Called when ``sb3_conther`` is imported; ``CONTHER`` carries the alias in its own ``policy_aliases``.
     """
-    from sb3_contrib import TQC
-    from stable_baselines3 import DDPG, SAC, TD3
-
-    from sb3_conther.sac_policies import TransformerSACPolicy, TransformerTQCPolicy
-
     for algo in (TD3, DDPG):
         algo.policy_aliases[POLICY_ALIAS] = TransformerTD3Policy
     SAC.policy_aliases[POLICY_ALIAS] = TransformerSACPolicy

@@ -28,7 +28,7 @@ from stable_baselines3.sac.policies import MultiInputPolicy as SACMultiInputPoli
 from stable_baselines3.td3.policies import MultiInputPolicy as TD3MultiInputPolicy
 from torch import nn
 
-from sb3_conther.wrappers import check_goal_space
+from sb3_conther.core.wrappers import check_goal_space
 
 MLP_POLICY_ALIAS = "ContextMlpPolicy"
 

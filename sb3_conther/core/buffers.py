@@ -20,7 +20,7 @@ from stable_baselines3.her.goal_selection_strategy import GoalSelectionStrategy
 from stable_baselines3.her.her_replay_buffer import HerReplayBuffer
 
 from sb3_conther import legacy
-from sb3_conther.wrappers import check_goal_space, window_len_of
+from sb3_conther.core.wrappers import check_goal_space, window_len_of
 
 RelabelFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 

@@ -1,0 +1,1 @@
+"""Experiments: studies (a declared grid of runs on a SQL queue), comparisons, and their reports."""

@@ -1,0 +1,1013 @@
+"""Studies: a declared grid of (task, env settings, variant, seed) runs, queued in a SQL database.
+
+    python -m sb3_conther.study run studies/reach.yml                 # local: sqlite, one worker per core
+    python -m sb3_conther.study run studies/reach.yml --workers 2 --storage postgresql://user@host/db
+    python -m sb3_conther.study work studies/reach.yml --storage postgresql://user@host/db   # another machine
+    python -m sb3_conther.study status studies/reach.yml
+    python -m sb3_conther.study report studies/reach.yml --docs docs/results.md
+
+A study file (``studies/*.yml``) names its runs; ``run`` queues every one of them that has not finished
+(not complete in the queue, and no CSV with all its epochs in the results), or those that ``--only``
+selects, and starts workers that take runs from the queue in the study's order. Each run is one
+rl_zoo3's ``train`` (``python -m sb3_conther``) through :func:`sb3_conther.compare.run_one`, in
+``<runs>/<study>/<group>/<variant>/seed_<s>``, checkpointed at every epoch end; when it finishes, its
+``epochs.csv`` is copied to ``<results>/<group>/<variant>/seed_<s>.csv`` (with a small ``.json`` of its
+compute), the files a study keeps in git.
+
+The queue (:mod:`sb3_conther.experiments.run_queue`) is a table in any database SQLAlchemy reaches: by default
+``sqlite:///<runs>/<study>/study.db``; for several machines a PostgreSQL server they all reach
+(``pip install 'sb3-conther[cluster]'``). Claims, beats, the reaping of dead workers' runs and
+completion are single atomic statements: no run is queued twice, taken by two workers, or written
+into the results by a worker that no longer holds it. A worker that dies stops beating; once its beat
+is older than the grace period, the next worker to look puts the run back in its place in the queue,
+and whoever takes it continues from its last epoch checkpoint: with the run folders on a shared file
+system from any machine, else on the same one (elsewhere it starts again from epoch 1). The training
+process exits when its worker dies (:func:`sb3_conther.zoo.exit_with_parent`), and is stopped when
+its worker loses the run or cannot reach the database for ``grace - heartbeat`` seconds.
+
+``report`` reads the committed CSVs alone and writes, per group, the table (mean and 95 % percentile-
+bootstrap intervals over seeds) and the learning curves, or for a study with ``factors`` its cells,
+main effects, interactions and contrasts; ``--docs`` also rewrites the study's block in a Markdown
+file, so that the published tables are the recomputed ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from fnmatch import fnmatchcase
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import yaml
+from sqlalchemy.exc import OperationalError
+
+from sb3_conther.data import HYPERPARAMS, STUDIES
+from sb3_conther.experiments import compare
+from sb3_conther.experiments.run_queue import Claim, Heartbeat, RunQueue, worker_name
+from sb3_conther.protocol.checkpoint import latest_checkpoint
+
+#: Variants beyond the paper's five, each with the algorithm it runs under.
+EXTRA_VARIANTS = {
+    "sb3_td3_her": "SB3 TD3+HER (MultiInputPolicy)",
+    "tqc_context": "TQC + context (K=6)",
+    "sb3_tqc_her": "TQC+HER (MultiInputPolicy)",
+    "sac_context": "SAC + context (K=6)",
+}
+LABELS = {**compare.VARIANTS, **EXTRA_VARIANTS}
+#: Algorithm per variant where it is not CONTHER (the paper's actor loss).
+VARIANT_ALGOS = {"sb3_td3_her": "td3", "tqc_context": "tqc", "sb3_tqc_her": "tqc", "sac_context": "sac"}
+#: Pairs whose difference in the paper's metric each group's table reports when both ran: (ours, baseline).
+PAIRS = (("conther_v1", "td3_her"), ("conther_v1", "sb3_td3_her"), ("tqc_context", "sb3_tqc_her"))
+#: The paper's baselines, against whose mean and best CONTHER-v1's gain is reported (section IV-B).
+PAPER_BASELINES = ("conther_v0", "td3_context", "td3_her", "td3")
+STUDY_KEYS = {
+    "study",
+    "results",
+    "epochs",
+    "episodes_per_epoch",
+    "eval_episodes",
+    "hyperparams",
+    "overrides",
+    "groups",
+    "factors",
+    "contrasts",
+}
+GROUP_KEYS = {"name", "task", "variants", "seeds", "env_kwargs", "epochs", "algo", "overrides", "reuse", "levels"}
+DOCS_BEGIN, DOCS_END = "<!-- study {name}: begin (python -m sb3_conther.study report) -->", "<!-- study {name}: end -->"
+#: The README's results table: ``report studies/<name>.yml --readme README.md`` rewrites what is between.
+README_BEGIN = "<!-- table {name}: begin (python -m sb3_conther.study report studies/{name}.yml --readme README.md) -->"
+README_END = "<!-- table {name}: end -->"
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One run of a study."""
+
+    group: str
+    task: str
+    variant: str
+    seed: int
+    algo: str
+    epochs: int
+    env_kwargs: tuple[tuple[str, Any], ...] = ()
+    #: rl_zoo3 ``--hyperparams`` entries (``key:value``) of this cell's group, after the study's own.
+    overrides: tuple[str, ...] = ()
+
+    @property
+    def key(self) -> str:
+        return f"{self.group}/{self.variant}/seed_{self.seed}"
+
+
+@dataclass
+class Study:
+    """A study file: where its results go, the protocol, and its groups of runs."""
+
+    name: str
+    results: Path
+    groups: list[dict[str, Any]]
+    epochs: int | None = None
+    episodes_per_epoch: int = 50
+    eval_episodes: int = 10
+    hyperparams: Path = HYPERPARAMS
+    overrides: list[str] = field(default_factory=list)
+    #: A factorial design: factor name -> its levels; each group names its ``levels`` (see :func:`factorial_report`).
+    factors: dict[str, list[str]] = field(default_factory=dict)
+    #: Pairs of groups whose difference the report gives, (ours, baseline).
+    contrasts: list[tuple[str, str]] = field(default_factory=list)
+    #: Groups whose runs another study already holds: group name -> that study's ``<results>/<group>`` folder.
+    reused: dict[str, Path] = field(default_factory=dict)
+
+    def group_results(self, group: str) -> Path:
+        """The folder of a group's CSVs: ``<results>/<group>``, or the other study's folder it reuses."""
+        return self.reused.get(group, self.results / group)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Study:
+        """Read and check a study file; every mistake is reported with what to change."""
+        path, root = Path(path), None
+        by_name = path.parent == Path(".") and path.suffix in ("", ".yml", ".yaml")
+        if not path.is_file() and by_name and (STUDIES / f"{path.stem}.yml").is_file():
+            # A study shipped in the package, by name (`study run reach`): its paths start at the current folder.
+            path, root = STUDIES / f"{path.stem}.yml", Path.cwd()
+        if not path.is_file():
+            names = sorted(p.stem for p in STUDIES.glob("*.yml"))
+            raise FileNotFoundError(f"no study file {path}; give a path, or the name of one the package ships: {names}")
+        spec = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(spec, dict):
+            raise ValueError(f"{path}: a study file is a mapping with keys {sorted(STUDY_KEYS)}")
+        unknown = set(spec) - STUDY_KEYS
+        if unknown:
+            raise ValueError(f"{path}: unknown keys {sorted(unknown)}; a study file has {sorted(STUDY_KEYS)}")
+        for key in ("study", "results", "groups"):
+            if key not in spec:
+                raise ValueError(f"{path}: missing '{key}' (a study needs a name, a results folder and groups of runs)")
+        if root is None:
+            root = path.resolve().parent.parent  # studies/<file> -> the checkout; relative paths start there
+            if (root / "__init__.py").is_file():
+                root = Path.cwd()  # the installed package's own copy, given by its path: never write into it
+        hyperparams = Path(spec.get("hyperparams", HYPERPARAMS))
+        study = cls(
+            name=str(spec["study"]),
+            results=Path(spec["results"]) if Path(spec["results"]).is_absolute() else root / spec["results"],
+            groups=list(spec["groups"]),
+            epochs=spec.get("epochs"),
+            episodes_per_epoch=int(spec.get("episodes_per_epoch", 50)),
+            eval_episodes=int(spec.get("eval_episodes", 10)),
+            hyperparams=hyperparams if hyperparams.is_absolute() else root / hyperparams,
+            overrides=[str(item) for item in spec.get("overrides", [])],
+            factors={str(name): [str(level) for level in levels] for name, levels in (spec.get("factors") or {}).items()},
+        )
+        for group in study.groups:
+            if isinstance(group, dict) and group.get("reuse"):
+                folder = Path(str(group["reuse"]))
+                study.reused[str(group.get("name", group.get("task")))] = folder if folder.is_absolute() else root / folder
+        study.cells()  # checks the groups
+        study.contrasts = study._checked_contrasts(spec.get("contrasts") or [], path)
+        return study
+
+    def _checked_contrasts(self, contrasts: Any, path: Path) -> list[tuple[str, str]]:
+        runs = {(cell.group, cell.variant) for cell in self.cells()}
+        groups = {group for group, _ in runs}
+        checked = []
+        for pair in contrasts:
+            if not (isinstance(pair, list) and len(pair) == 2):
+                raise ValueError(f"{path}: a contrast is a pair [ours, baseline] of groups or group/variant; got {pair!r}")
+            for item in map(str, pair):
+                group, _, variant = item.partition("/")
+                variants = sorted(v for g, v in runs if g == group)
+                if group not in groups or (variant and variant not in variants) or (not variant and len(variants) != 1):
+                    raise ValueError(
+                        f"{path}: contrast item {item!r} names no run set: give a group with one variant, or "
+                        f"<group>/<variant>, from groups {sorted(groups)}"
+                    )
+            checked.append((str(pair[0]), str(pair[1])))
+        return checked
+
+    def contrast_runs(self, item: str) -> tuple[str, str]:
+        """The (group, variant) a contrast item names: ``<group>/<variant>``, or a group of one variant."""
+        group, _, variant = item.partition("/")
+        if not variant:
+            (variant,) = {cell.variant for cell in self.cells() if cell.group == group}
+        return group, variant
+
+    def group_epochs(self, group: str) -> int:
+        """The epochs of a group's runs."""
+        return next(cell.epochs for cell in self.cells() if cell.group == group)
+
+    def group_variants(self, group: str) -> list[str]:
+        """The variants a group declares, in its order."""
+        return list(dict.fromkeys(cell.variant for cell in self.cells() if cell.group == group))
+
+    def cells(self) -> list[Cell]:
+        ranked: list[tuple[int, Cell]] = []
+        for index, group in enumerate(self.groups):
+            where = f"study {self.name}, group {index + 1}"
+            if not isinstance(group, dict) or "task" not in group:
+                raise ValueError(f"{where}: a group is a mapping with at least 'task' (keys: {sorted(GROUP_KEYS)})")
+            unknown = set(group) - GROUP_KEYS
+            if unknown:
+                raise ValueError(f"{where}: unknown keys {sorted(unknown)}; a group has {sorted(GROUP_KEYS)}")
+            task = str(group["task"])
+            epochs = group.get("epochs", self.epochs) or compare.PAPER_EPOCHS.get(task, 20)
+            env_kwargs = tuple(sorted((group.get("env_kwargs") or {}).items()))
+            overrides = group.get("overrides") or []
+            if not isinstance(overrides, list) or not all(isinstance(item, str) and ":" in item for item in overrides):
+                raise ValueError(
+                    f"{where}: 'overrides' is a list of rl_zoo3 hyperparameters as 'key:value' strings, "
+                    f'e.g. ["gamma:0.95"]; got {overrides!r}'
+                )
+            variants = list(group.get("variants", ["conther_v1", "td3_her"]))
+            levels = group.get("levels") or {}
+            if self.factors and (set(levels) != set(self.factors) or not isinstance(levels, dict)):
+                raise ValueError(
+                    f"{where}: 'levels' names a level of every factor ({', '.join(self.factors)}), e.g. "
+                    f"{ {name: values[0] for name, values in self.factors.items()} }; got {levels!r}"
+                )
+            if self.factors and len(variants) != 1:
+                raise ValueError(f"{where}: in a factorial study a group is one cell: give it one variant, got {variants}")
+            if group.get("reuse") and (group.get("overrides") or group.get("algo")):
+                raise ValueError(
+                    f"{where}: a group that reuses another study's runs trains nothing: drop its overrides and algo"
+                )
+            for variant in variants:
+                if not (self.hyperparams / f"{variant}.yml").is_file():
+                    found = sorted(p.stem for p in self.hyperparams.glob("*.yml"))
+                    raise ValueError(f"{where}: no hyperparams/{variant}.yml for variant '{variant}'; variants: {found}")
+            # Seed-major: the queue runs every variant at a seed before the next seed, so that a study
+            # stopped part-way compares all its variants on the same seeds (in the file's variant order).
+            for rank, seed in enumerate(group.get("seeds", [0, 1, 2])):
+                for variant in variants:
+                    algo = str(group.get("algo", VARIANT_ALGOS.get(variant, "conther")))
+                    name = str(group.get("name", task))
+                    cell = Cell(name, task, variant, int(seed), algo, int(epochs), env_kwargs, tuple(overrides))
+                    ranked.append((rank, cell))
+        # Seed-major across groups too (each group's n-th seed, then the next): a study stopped part-way
+        # has every group at its first seeds. The sort is stable: groups and variants keep the file's order.
+        ranked.sort(key=lambda item: item[0])
+        cells = [cell for _, cell in ranked]
+        keys = [cell.key for cell in cells]
+        repeated = sorted({key for key in keys if keys.count(key) > 1})
+        if repeated:
+            raise ValueError(
+                f"study {self.name}: runs {repeated} are declared twice; give groups of the same task with "
+                "different env settings their own 'name'"
+            )
+        return cells
+
+
+def default_storage(study: Study, runs: Path) -> str:
+    folder = (runs / study.name).resolve()
+    folder.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{folder / 'study.db'}"
+
+
+def open_queue(study: Study, storage: str, heartbeat: float | None = None, grace: float | None = None) -> RunQueue:
+    """The queue of ``study``'s runs on ``storage`` (its heartbeat and grace stored with it the first time)."""
+    return RunQueue(storage, study.name, heartbeat, grace)
+
+
+def committed_csv(study: Study, cell: Cell) -> Path:
+    """Where ``cell``'s epochs CSV is kept in the study's results, or in those of the study it reuses (the files in git)."""
+    return study.group_results(cell.group) / cell.variant / f"seed_{cell.seed}.csv"
+
+
+def committed(study: Study, cell: Cell) -> bool:
+    """Whether the results already hold every epoch of ``cell``: the run is done, wherever it ran."""
+    path = committed_csv(study, cell)
+    return path.is_file() and len(compare.read_epochs(path).get("epoch", [])) >= cell.epochs
+
+
+def select(study: Study, only: Sequence[str] | None) -> list[Cell]:
+    """The study's runs whose keys match one of the ``only`` patterns (fnmatch; all runs without any)."""
+    cells = study.cells()
+    if not only:
+        return cells
+    chosen = [cell for cell in cells if any(fnmatchcase(cell.key, pattern) for pattern in only)]
+    if not chosen:
+        examples = ", ".join(cell.key for cell in cells[:3])
+        raise ValueError(
+            f"--only {' '.join(only)} matches none of study {study.name}'s {len(cells)} runs; a run's key is "
+            f"<group>/<variant>/seed_<s>, e.g. {examples} (patterns like '*/conther_v1/*' or '*/seed_2')"
+        )
+    return chosen
+
+
+def enqueue(study: Study, queue: RunQueue, only: Sequence[str] | None = None) -> list[str]:
+    """
+    Queue every run (of those ``only`` selects) that is neither finished nor in the queue; return their keys.
+
+    A run is finished when the queue has it complete or when the study's results already hold all its
+    epochs: a checkout whose run folders and queue are gone (a new machine) queues only what its CSVs
+    lack. Runs another study holds (``reuse``) are never queued; a failed run is queued again.
+    """
+    ranks = {cell.key: rank for rank, cell in enumerate(study.cells())}
+    wanted = [cell.key for cell in select(study, only) if cell.group not in study.reused and not committed(study, cell)]
+    return queue.enqueue(wanted, ranks)
+
+
+def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
+    """This machine's float32 matmul throughput now (GFLOP/s), measured the way benchmarks/update.py does."""
+    import torch as th
+
+    a, b = th.randn(size, size), th.randn(size, size)
+    a @ b
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
+
+
+def run_cell(
+    study: Study,
+    cell: Cell,
+    runs: Path,
+    threads: int = 1,
+    should_stop: Callable[[], str | None] | None = None,
+    publish: Callable[[float], bool] | None = None,
+) -> float:
+    """
+    Train (or continue, or keep) one run, copy its CSV into the results, return its last-5 success rate.
+
+    :param should_stop: Polled while the run trains; a reason stops the training (``compare.RunStopped``).
+    :param publish: Called with the success rate once the run has finished, before its CSV is copied into
+        the results; False keeps the results as they are (a worker that no longer holds the run).
+    """
+    if cell.group in study.reused:
+        raise RuntimeError(f"{cell.key} reuses the runs in {study.reused[cell.group]}; train it in the study that holds them")
+    args = SimpleNamespace(
+        out=runs / study.name / cell.group,
+        algo=cell.algo,
+        env=cell.task,
+        hyperparams=study.hyperparams,
+        threads=threads,
+        env_kwargs=[f"{key}:{value!r}" for key, value in cell.env_kwargs] or None,
+        episodes_per_epoch=study.episodes_per_epoch,
+        eval_episodes=study.eval_episodes,
+        stop_when_solved=None,
+        buffer_size=None,
+        progress=False,
+        extra_hyperparams=[*study.overrides, *cell.overrides],
+    )
+    n_timesteps = cell.epochs * study.episodes_per_epoch * compare.episode_steps(cell.task)
+    folder = compare.run_dir(args.out, cell.variant, cell.seed)
+    if committed(study, cell) and not compare.finished(folder, cell.epochs):
+        # Queued before its CSV came in from elsewhere (another machine, a pull): the results decide.
+        value = float(np.mean(compare.read_epochs(committed_csv(study, cell))["success_rate"][-5:]))
+        if publish is not None:
+            publish(value)
+        return value
+    resumes_from = resume_epoch(folder)
+    gflops = matmul_gflops()
+    start = time.perf_counter()
+    message = compare.run_one(args, cell.variant, cell.seed, n_timesteps, cell.epochs, should_stop)  # type: ignore[arg-type]
+    wall = time.perf_counter() - start
+    found = compare.find_epochs(folder)
+    values = compare.read_epochs(found) if found is not None else {}
+    if len(values.get("epoch", [])) < cell.epochs:
+        raise RuntimeError(f"{cell.key}: {len(values.get('epoch', []))} of {cell.epochs} epochs after training; see {folder}")
+    value = float(np.mean(values["success_rate"][-5:]))
+    if publish is not None and not publish(value):
+        return value
+    (written,) = compare.export_results(args.out, study.results / cell.group, [cell.variant], [cell.seed])
+    compute = written.with_suffix(".json")
+    if "trained" in message or not compute.is_file():  # a kept run keeps the compute of its training
+        # A resumed run's wall time covers the epochs after its checkpoint only: say how many.
+        timed = len(values["epoch"]) - resumes_from
+        info = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads}
+        compute.write_text(json.dumps({**info, "epochs": len(values["epoch"]), "epochs_timed": timed}) + "\n")
+    return value
+
+
+def resume_epoch(folder: Path) -> int:
+    """The epoch a run in ``folder`` continues from: its newest whole checkpoint's, 0 without one."""
+    latest = latest_checkpoint(folder / "checkpoints", verbose=0)  # checked: epoch_<n>, whole
+    return int(latest.name.removeprefix("epoch_")) if latest is not None else 0
+
+
+def work(
+    study: Study,
+    storage: str,
+    runs: Path,
+    heartbeat: float | None = None,
+    grace: float | None = None,
+    poll: float = 5.0,
+    only: Sequence[str] | None = None,
+) -> int:
+    """
+    Take runs (of those ``only`` selects) until none waits or runs; return how many this worker finished.
+
+    A worker with nothing to take waits while others run: one of their runs may go stale and come back.
+    While it trains a run it beats; when the run is taken from it, or its beats cannot get through,
+    it stops the training and writes nothing of that run into the results.
+    """
+    queue = open_queue(study, storage, heartbeat, grace)
+    cells = {cell.key: cell for cell in study.cells()}
+    keys = [cell.key for cell in select(study, only)] if only else None
+    owner = worker_name()
+    done = 0
+    while True:
+        try:
+            queue.reap()
+            claim = queue.claim(owner, keys)
+            idle = claim is None and queue.count("running", keys=keys) > 0
+        except OperationalError as error:  # the database is out of reach: wait for it, holding nothing
+            print(f"[{study.name}] {owner}: the queue is out of reach ({type(error).__name__}); retrying", flush=True)
+            time.sleep(poll)
+            continue
+        if claim is None:
+            if not idle:
+                return done
+            time.sleep(poll)
+            continue
+        if claim.key not in cells:
+            queue.fail(claim, f"the queue holds {claim.key}, which {study.name}'s study file no longer declares")
+            continue
+        print(f"[{study.name}] {claim.key}: started (claim {claim.token}, {owner})", flush=True)
+        done += _train_claimed(study, queue, claim, cells[claim.key], runs)
+
+
+def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs: Path) -> bool:
+    """Train the run ``claim`` holds, beating meanwhile; whether it finished and its results were written."""
+    beats = Heartbeat(queue, claim)
+    published: list[bool] = []
+
+    def publish(value: float) -> bool:
+        # Complete only while the claim is this worker's: then, and only then, its results are written.
+        # A database out of reach is tried again until the claim would be lost.
+        while beats.lost() is None:
+            try:
+                published.append(queue.complete(claim, value))
+                return published[-1]
+            except OperationalError:
+                time.sleep(queue.heartbeat)
+        published.append(False)
+        return False
+
+    try:
+        value = run_cell(study, cell, runs, should_stop=beats.lost, publish=publish)
+    except compare.RunStopped as stopped:
+        print(f"[{study.name}] {claim.key}: stopped, {stopped}; nothing of it is written to the results", flush=True)
+        return False
+    except RuntimeError as error:
+        try:
+            queue.fail(claim, str(error))
+        except OperationalError:  # the database is out of reach: the run is reaped and tried again instead
+            pass
+        print(f"[{study.name}] {claim.key}: failed: {error}", flush=True)
+        return False
+    finally:
+        beats.stop()
+    if published and published[-1]:
+        print(f"[{study.name}] {claim.key}: finished, last-5 success rate {value:.3f}", flush=True)
+        return True
+    print(f"[{study.name}] {claim.key}: trained, but the run was no longer this worker's: results not written", flush=True)
+    return False
+
+
+# ---------------------------------------------------------------------------------------------- statistics
+
+
+def bootstrap_interval(samples: Sequence[np.ndarray], statistic: Any, n_resamples: int = 10_000) -> tuple[float, float]:
+    """
+    The 95 % percentile-bootstrap interval of ``statistic`` over independent samples (seeds resampled
+    with replacement within each sample); NaN with fewer than two seeds in any sample.
+    """
+    from scipy.stats import bootstrap
+
+    if any(len(sample) < 2 for sample in samples):
+        return math.nan, math.nan
+    if all(np.ptp(sample) == 0 for sample in samples):  # every resample gives the same value
+        value = float(statistic(*samples, axis=-1))
+        return value, value
+    result = bootstrap(
+        tuple(np.asarray(sample, dtype=float) for sample in samples),
+        statistic,
+        n_resamples=n_resamples,
+        confidence_level=0.95,
+        method="percentile",
+        vectorized=True,
+        rng=np.random.default_rng(0),
+    )
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)
+
+
+def _mean(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.mean(x, axis=axis)
+
+
+def run_metrics(values: dict[str, np.ndarray], last: int = 5, threshold: float = 0.9) -> dict[str, float]:
+    """
+    Per run: the paper's metric (share of validation transitions that succeed, mean of the last ``last``
+    epochs), final-step success over the same epochs, and the first epoch whose final-step success
+    reaches ``threshold`` (NaN if none did).
+    """
+    reached = np.flatnonzero(values["final_success_rate"] >= threshold)
+    return {
+        "success": float(np.mean(values["success_rate"][-last:])),
+        "final": float(np.mean(values["final_success_rate"][-last:])),
+        "epochs_to": float(values["epoch"][reached[0]]) if reached.size else math.nan,
+    }
+
+
+def read_results(
+    folder: Path, epochs: int, variants: Sequence[str] | None = None
+) -> tuple[dict[str, dict[int, dict[str, np.ndarray]]], list[str]]:
+    """Finished runs per variant and seed from ``<folder>/<variant>/seed_<s>.csv`` (of ``variants``), and the partial ones."""
+    finished: dict[str, dict[int, dict[str, np.ndarray]]] = {}
+    partial = []
+    for path in sorted(folder.glob("*/seed_*.csv")):
+        values = compare.read_epochs(path)
+        variant, seed = path.parent.name, int(path.stem.removeprefix("seed_"))
+        if variants is not None and variant not in variants:
+            continue
+        if values and len(values["epoch"]) >= epochs:
+            finished.setdefault(variant, {})[seed] = {key: value[:epochs] for key, value in values.items()}
+        else:
+            partial.append(f"{variant}/seed_{seed} ({len(values.get('epoch', []))} of {epochs} epochs)")
+    return finished, partial
+
+
+def _fmt(mean: float, low: float, high: float, digits: int = 3, sign: bool = False) -> str:
+    if math.isnan(mean):
+        return "n/a"
+    number = f"{mean:+.{digits}f}" if sign else f"{mean:.{digits}f}"
+    if math.isnan(low):
+        return number
+    return f"{number} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def _order(variants: Sequence[str]) -> list[str]:
+    known = list(LABELS)
+    return sorted(variants, key=lambda v: (known.index(v) if v in known else len(known), v))
+
+
+def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5) -> tuple[str, dict[str, Any]]:
+    """The Markdown table of one group, from its CSVs alone, and the numbers behind it."""
+    finished, partial = read_results(study.group_results(group), epochs, study.group_variants(group))
+    name = f"**{task}**" if group == task else f"**{group}** ({task})"
+    lines = [
+        f"{name}: {epochs} epochs of {study.episodes_per_epoch} episodes, "
+        f"{study.eval_episodes} validation episodes per epoch; means over the last {last} epochs",
+        "",
+        "| variant | seeds | success rate (paper's metric) | final-step success "
+        "| first epoch with final-step success >= 0.9 |",
+        "|---|---|---|---|---|",
+    ]
+    numbers: dict[str, Any] = {}
+    per_variant: dict[str, dict[str, np.ndarray]] = {}
+    for variant in _order(list(finished)):
+        runs = finished[variant]
+        metrics = [run_metrics(runs[seed], last) for seed in sorted(runs)]
+        arrays = {key: np.array([m[key] for m in metrics]) for key in metrics[0]}
+        per_variant[variant] = arrays
+        cells = []
+        for key in ("success", "final"):
+            mean = float(np.mean(arrays[key]))
+            cells.append(_fmt(mean, *bootstrap_interval([arrays[key]], _mean)))
+            numbers[f"{variant}/{key}"] = mean
+        # A run that never reached 0.9 counts as epochs + 1 (censored), so the mean is a lower bound there.
+        to = np.where(np.isnan(arrays["epochs_to"]), epochs + 1, arrays["epochs_to"])
+        reached = int(np.sum(~np.isnan(arrays["epochs_to"])))
+        if reached:
+            mean_to = _fmt(float(np.mean(to)), *bootstrap_interval([to], _mean), digits=1)
+            cells.append(f"{mean_to} ({reached}/{len(to)} reached)")
+        else:
+            cells.append(f"not by epoch {epochs} (0/{len(to)})")
+        seeds = ", ".join(str(seed) for seed in sorted(runs))
+        lines.append(f"| {LABELS.get(variant, variant)} | {len(runs)} ({seeds}) | " + " | ".join(cells) + " |")
+    gains = []
+    # The paper's two headline numbers are for point reaching on its UR3 (our UR3Reach-v0, any servo);
+    # on other tasks the gains are shown without them.
+    on_paper_task = task.startswith("UR3Reach")
+    baselines = [b for b in PAPER_BASELINES if b in per_variant]
+    if "conther_v1" in per_variant and len(baselines) > 1:
+        v1 = per_variant["conther_v1"]["success"]
+        others = [per_variant[b]["success"] for b in baselines]
+
+        def over_mean(first: np.ndarray, *rest: np.ndarray, axis: int = -1) -> np.ndarray:
+            return 100 * (np.mean(first, axis=axis) - np.mean([np.mean(r, axis=axis) for r in rest], axis=0))
+
+        gain = float(over_mean(v1, *others))
+        numbers["gain_over_mean_pp"] = gain
+        names = ", ".join(LABELS[b] for b in baselines)
+        gains.append(
+            f"- CONTHER-v1 over the mean of {names}: "
+            f"{_fmt(gain, *bootstrap_interval([v1, *others], over_mean), 1, True)} pp"
+            + (" (paper: +38.46)" if on_paper_task else "")
+        )
+
+    def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+        return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
+
+    for ours, other in PAIRS:
+        if ours in per_variant and other in per_variant:
+            a, b = per_variant[ours]["success"], per_variant[other]["success"]
+            gain = float(diff(a, b))
+            numbers["gain_over_" + other + "_pp" if ours == "conther_v1" else f"gain_{ours}_over_{other}_pp"] = gain
+            paper = " (paper: +28.21)" if (ours, other) == ("conther_v1", "td3_her") and on_paper_task else ""
+            interval = _fmt(gain, *bootstrap_interval([a, b], diff), 1, True)
+            gains.append(f"- {LABELS[ours]} over {LABELS[other]}: {interval} pp{paper}")
+    if not per_variant:  # nothing finished: the caption alone, no table without rows
+        lines = lines[:1]
+    if gains:
+        title = "Gain in success rate (paper's metric), percentage points [95 % bootstrap interval over seeds]:"
+        lines += ["", title, "", *gains]
+    if partial:
+        lines += ["", f"Not in the table (unfinished): {', '.join(partial)}."]
+    declared = [c for c in study.cells() if c.group == group]
+    missing = [f"{c.variant}/seed_{c.seed}" for c in declared if not committed_csv(study, c).is_file()]
+    if missing:
+        lines += ["", f"No results yet (queued or running): {', '.join(missing)}."]
+    return "\n".join(lines), numbers
+
+
+def plot_curves(
+    study: Study, curves: dict[str, list[dict[str, np.ndarray]]], title: str, path: Path, bands: bool = True
+) -> Path | None:
+    """
+    Success rate and final-step success against env steps: per line, the mean over its runs.
+
+    :param curves: label -> the runs (each a CSV's columns) of one line.
+    :param bands: Also shade the 95 % bootstrap band over runs.
+    :return: ``path``, or None when there is nothing to draw.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not curves:
+        return None
+    panels = (("success_rate", "success rate (validation transitions)"), ("final_success_rate", "final-step success"))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6) if len(curves) <= 6 else (12, 4.2))
+    for ax, (key, panel) in zip(axes, panels, strict=True):
+        for index, (label, runs) in enumerate(curves.items()):
+            values = np.stack([run[key] for run in runs])
+            x = runs[0]["timesteps"]  # env steps at each epoch's end, as in the CSV
+            style = "-" if index < 10 else "--"  # matplotlib's cycle has 10 colours
+            (line,) = ax.plot(x, values.mean(axis=0), style, label=f"{label} ({compare.seeds_label(len(runs))})")
+            if bands and len(runs) > 1:
+                band = np.array([bootstrap_interval([values[:, i]], _mean, n_resamples=2000) for i in range(values.shape[1])])
+                ax.fill_between(x, band[:, 0], band[:, 1], color=line.get_color(), alpha=0.2)
+        ax.set_title(panel)
+        ax.set_xlabel(f"env steps (an epoch is {study.episodes_per_epoch} episodes)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8 if len(curves) <= 6 else 7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> Path | None:
+    """A group's variants: mean and 95 % bootstrap band over seeds."""
+    finished, _ = read_results(study.group_results(group), epochs, study.group_variants(group))
+    curves = {LABELS.get(v, v): [finished[v][seed] for seed in sorted(finished[v])] for v in _order(list(finished))}
+    return plot_curves(study, curves, f"{study.name}, {group}: mean over seeds, 95 % bootstrap band", out / f"{group}.png")
+
+
+def _cell_runs(study: Study, last: int) -> dict[str, tuple[dict[str, str], dict[str, np.ndarray], list[int]]]:
+    """Per group of a factorial study: its levels, its finished runs' metrics (arrays over seeds) and their seeds."""
+    cells: dict[str, tuple[dict[str, str], dict[str, np.ndarray], list[int]]] = {}
+    for group in study.groups:
+        name = str(group.get("name", group["task"]))
+        (variant,) = study.group_variants(name)
+        runs = read_results(study.group_results(name), study.group_epochs(name), [variant])[0].get(variant, {})
+        metrics = [run_metrics(runs[seed], last) for seed in sorted(runs)]
+        arrays = {key: np.array([m[key] for m in metrics]) for key in ("success", "final")}
+        cells[name] = ({k: str(v) for k, v in group["levels"].items()}, arrays, sorted(runs))
+    return cells
+
+
+def _design(study: Study, cells: dict[str, Any]) -> list[str] | None:
+    """The groups of the full 2^k design in the order of its corners (first factor slowest), or None if one is missing."""
+    import itertools
+
+    by_levels = {tuple(levels[f] for f in study.factors): name for name, (levels, _, _) in cells.items()}
+    corners = list(itertools.product(*study.factors.values()))
+    if not all(corner in by_levels for corner in corners):
+        return None
+    return [by_levels[corner] for corner in corners]
+
+
+def factorial_report(study: Study, last: int = 5) -> str:
+    """
+    A factorial study's report, from the CSVs alone: every cell, each factor's main effect, the two-factor
+    interactions and the declared contrasts, each with its 95 % bootstrap interval over seeds.
+
+    The effects use the cells of the full design (each factor at its two declared levels). A main
+    effect is the mean over the cells at a factor's second level minus that at its first; an interaction
+    of two factors is how much the first's effect changes when the second goes from its first level to
+    its second (each simple effect averaged over the other factors). Seeds are resampled within each
+    cell; the cells are independent runs.
+    """
+    factors = study.factors
+    names = list(factors)
+    if any(len(levels) != 2 for levels in factors.values()):
+        raise ValueError(f"study {study.name}: the factorial report takes two levels per factor, got {factors}")
+    cells = _cell_runs(study, last)
+    lines = [
+        f"**{study.name}**: every cell of the design and the other arms, {study.eval_episodes} validation episodes per "
+        f"epoch; means over the last {last} epochs [95 % bootstrap interval over seeds]",
+        "",
+        "| cell | " + " | ".join(names) + " | seeds | success rate (paper's metric) | final-step success |",
+        "|---|" + "---|" * len(names) + "---|---|---|",
+    ]
+    for name, (levels, arrays, seeds) in cells.items():
+        if not seeds:
+            row = ["no finished run yet", "", ""]
+        else:
+            row = [f"{len(seeds)} ({', '.join(map(str, seeds))})"]
+            row += [_fmt(float(np.mean(arrays[k])), *bootstrap_interval([arrays[k]], _mean)) for k in ("success", "final")]
+        lines.append(f"| {name} | " + " | ".join(levels[f] for f in names) + " | " + " | ".join(row) + " |")
+    design = _design(study, cells)
+    samples = [cells[name][1]["success"] for name in design] if design else []
+    if not design or any(len(sample) < 2 for sample in samples):
+        lines += ["", "Effects: not yet (every cell of the full design needs at least two finished seeds)."]
+    else:
+        k = len(names)
+
+        def contrast(weights: np.ndarray) -> Any:
+            def statistic(*groups: np.ndarray, axis: int = -1) -> np.ndarray:
+                means = np.stack([np.mean(g, axis=axis) for g in groups])
+                return 100 * np.tensordot(weights, means, axes=(0, 0))
+
+            return statistic
+
+        # Corner i's level of factor f: bit (k - 1 - f) of i (itertools.product, first factor slowest).
+        signs = np.array([[1.0 if (i >> (k - 1 - f)) & 1 else -1.0 for f in range(k)] for i in range(2**k)])
+        lines += [
+            "",
+            f"Main effects, percentage points of success rate (second level minus first, over the {2**k} cells):",
+            "",
+        ]
+        for f, name in enumerate(names):
+            weights = signs[:, f] / 2 ** (k - 1)
+            value = float(contrast(weights)(*samples))
+            interval = bootstrap_interval(samples, contrast(weights))
+            lines.append(f"- {name} ({factors[name][0]} -> {factors[name][1]}): {_fmt(value, *interval, 1, True)}")
+        lines += ["", "Two-factor interactions (the change in the first factor's effect when the second changes), pp:", ""]
+        for f in range(k):
+            for g in range(f + 1, k):
+                weights = signs[:, f] * signs[:, g] / 2 ** (k - 2)
+                value = float(contrast(weights)(*samples))
+                low, high = bootstrap_interval(samples, contrast(weights))
+                clear = " (its interval excludes 0)" if low > 0 or high < 0 else ""
+                lines.append(f"- {names[f]} x {names[g]}: {_fmt(value, low, high, 1, True)}{clear}")
+    if study.contrasts:
+        lines += ["", contrasts_section(study, last)]
+    return "\n".join(lines)
+
+
+def _success_over_seeds(study: Study, item: str, last: int) -> np.ndarray:
+    """The paper's metric of every finished seed of a contrast item's runs."""
+    group, variant = study.contrast_runs(item)
+    runs = read_results(study.group_results(group), study.group_epochs(group), [variant])[0].get(variant, {})
+    return np.array([run_metrics(runs[seed], last)["success"] for seed in sorted(runs)])
+
+
+def contrasts_section(study: Study, last: int = 5) -> str:
+    """The declared contrasts: ours minus the baseline in the paper's metric, with the bootstrap interval over seeds."""
+
+    def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+        return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
+
+    lines = ["Contrasts, percentage points of success rate [95 % bootstrap interval over seeds]:", ""]
+    for ours, other in study.contrasts:
+        a, b = _success_over_seeds(study, ours, last), _success_over_seeds(study, other, last)
+        text = _fmt(float(diff(a, b)), *bootstrap_interval([a, b], diff), 1, True) if len(a) and len(b) else "not yet"
+        lines.append(f"- {ours} minus {other}: {text}")
+    return "\n".join(lines)
+
+
+def plot_cells(study: Study, out: Path) -> Path | None:
+    """Every group of a factorial study: the mean over its seeds (no bands: a dozen lines)."""
+    curves: dict[str, list[dict[str, np.ndarray]]] = {}
+    for group in study.groups:
+        name = str(group.get("name", group["task"]))
+        (variant,) = study.group_variants(name)
+        runs = read_results(study.group_results(name), study.group_epochs(name), [variant])[0].get(variant, {})
+        if runs:
+            curves[name] = [runs[seed] for seed in sorted(runs)]
+    return plot_curves(study, curves, f"{study.name}: mean over seeds", out / "cells.png", bands=False)
+
+
+def compute_table(study: Study) -> str:
+    """Wall time and machine speed per finished run, from the ``.json`` files beside the CSVs."""
+    lines = ["| run | wall time (min) | matmul GFLOP/s at its start |", "|---|---|---|"]
+    for path in sorted(study.results.glob("*/*/seed_*.json")):
+        info = json.loads(path.read_text())
+        key = f"{path.parent.parent.name}/{path.parent.name}/{path.stem}"
+        wall = f"{info['wall_s'] / 60:.1f}"
+        epochs, timed = info.get("epochs"), info.get("epochs_timed")
+        if epochs and timed and timed < epochs:  # resumed: scaled to the whole run, and said so
+            wall = f"{info['wall_s'] / 60 * epochs / timed:.1f} (from {timed} of {epochs} epochs, resumed)"
+        lines.append(f"| {key} | {wall} | {info['matmul_gflops']:.0f} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
+def report(study: Study, last: int = 5) -> str:
+    """
+    Every group's table and figure (a factorial study: its cells and effects), from the CSVs alone.
+
+    Writes ``<results>/summary.md`` and returns its text.
+    """
+    study.results.mkdir(parents=True, exist_ok=True)
+    groups: dict[str, tuple[str, int]] = {}
+    for cell in study.cells():
+        groups.setdefault(cell.group, (cell.task, cell.epochs))
+    parts = []
+    if study.factors:
+        parts.append(factorial_report(study, last))
+        figure = plot_cells(study, study.results)
+        if figure is not None:
+            parts.append(f"![learning curves]({figure.name})")
+        groups = {}
+    for group, (task, epochs) in groups.items():
+        table, _ = group_table(study, group, task, epochs, last)
+        figure = plot_group(study, group, task, epochs, study.results)
+        parts.append(table + (f"\n\n![{group}]({figure.name})" if figure else ""))
+    if study.contrasts and not study.factors:
+        parts.append(contrasts_section(study, last))
+    compute = compute_table(study)
+    if compute:
+        parts.append("Compute per run (one torch thread each; machines differ about 3x, so the matmul speed):\n\n" + compute)
+    text = "\n\n".join(parts) + "\n"
+    (study.results / "summary.md").write_text(text)
+    return text
+
+
+def docs_block(study: Study, text: str, docs: Path) -> str:
+    """``text`` as the block of ``study`` in a Markdown file under ``docs``' folder (figure links made relative)."""
+    relative = os.path.relpath(study.results, docs.resolve().parent)
+    linked = text.replace("](", f"]({relative}/").replace(f"]({relative}/http", "](http")
+    return f"{DOCS_BEGIN.format(name=study.name)}\n{linked}{DOCS_END.format(name=study.name)}"
+
+
+def update_docs(study: Study, text: str, docs: Path) -> None:
+    """Replace (or append) the study's block in ``docs``."""
+    _replace_block(docs, DOCS_BEGIN.format(name=study.name), DOCS_END.format(name=study.name), docs_block(study, text, docs))
+
+
+def readme_table(study: Study, last: int = 5) -> str:
+    """The table of the study's first group alone (its header and rows), as the README shows it."""
+    group, (task, epochs) = next(iter({cell.group: (cell.task, cell.epochs) for cell in study.cells()}.items()))
+    table, _ = group_table(study, group, task, epochs, last)
+    return "\n".join(line for line in table.splitlines() if line.startswith("|"))
+
+
+def update_readme(study: Study, readme: Path) -> None:
+    """Rewrite the study's table block in ``readme``, which must already hold its markers."""
+    begin, end = README_BEGIN.format(name=study.name), README_END.format(name=study.name)
+    if begin not in readme.read_text():
+        raise SystemExit(f"{readme} has no line {begin!r}: put it, and {end!r} after it, where the table goes")
+    _replace_block(readme, begin, end, f"{begin}\n{readme_table(study)}\n{end}")
+
+
+def _replace_block(path: Path, begin: str, end: str, block: str) -> None:
+    content = path.read_text() if path.is_file() else ""
+    if begin in content and end in content:
+        head, rest = content.split(begin, 1)
+        content = head + block + rest.split(end, 1)[1]
+    else:
+        content = content.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(content)
+
+
+def status(study: Study, storage: str, runs: Path | None = None) -> str:
+    """One line per run: its queue state (and who holds it), and for a run with a folder under ``runs``, its epochs done."""
+    rows = RunQueue.peek(storage, study.name)
+    lines = []
+    complete = 0
+    for cell in study.cells():
+        row = rows.get(cell.key)
+        name = row["state"] if row is not None else "not queued"
+        if name == "running" and row is not None:
+            name += f" ({row['owner']}, claim {row['claim']})"
+        if not name.startswith("complete") and committed(study, cell):
+            where = "in the results" if cell.group not in study.reused else f"in {study.reused[cell.group]}"
+            name = f"complete (its CSV is {where}, {cell.epochs} epochs)"
+        complete += name.startswith("complete")
+        if runs is not None and not name.startswith("complete"):
+            found = compare.find_epochs(compare.run_dir(runs / study.name / cell.group, cell.variant, cell.seed))
+            done = len(compare.read_epochs(found).get("epoch", [])) if found is not None else 0
+            if done:  # checkpointed epochs: a stopped run continues from here
+                name += f", {done} of {cell.epochs} epochs"
+        lines.append(f"{cell.key}: {name}")
+    lines.append(f"{complete} of {len(study.cells())} runs finished")
+    return "\n".join(lines)
+
+
+def check_tasks(study: Study) -> None:
+    """Make and reset every task of the study once, so that a task this venv cannot run fails here, not per run."""
+    import gymnasium as gym
+    import mujoco
+
+    import conther_envs  # noqa: F401  (registers the UR3 tasks)
+
+    for task, env_kwargs in sorted({(cell.task, cell.env_kwargs) for cell in study.cells()}, key=repr):
+        try:
+            env = gym.make(task, **dict(env_kwargs))
+            env.reset(seed=0)
+            env.close()
+        except Exception as error:
+            hint = ""
+            if task.startswith("Fetch") and tuple(int(p) for p in mujoco.__version__.split(".")[:2]) >= (3, 12):
+                hint = (
+                    f" gymnasium-robotics' Fetch tasks need mujoco < 3.12 (this venv has {mujoco.__version__}): "
+                    f"run `make setup-fetch`, then `.venv-fetch/bin/python -m sb3_conther.study ...`."
+                )
+            problem = f"{type(error).__name__}: {error}"
+            raise RuntimeError(f"study {study.name}: {task} does not run here ({problem}).{hint}") from error
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("command", choices=["run", "work", "status", "report"])
+    parser.add_argument(
+        "study", type=Path, help="a study file, e.g. studies/reach.yml, or the name of one the package ships (reach)"
+    )
+    parser.add_argument("--runs", type=Path, default=Path("runs/studies"), help="folder of the run folders and checkpoints")
+    parser.add_argument("--storage", default=None, help="SQLAlchemy URL of the queue (default: sqlite in --runs)")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="run: workers started here")
+    parser.add_argument(
+        "--heartbeat", type=float, default=None, help="seconds between a worker's beats (stored with the study; default 60)"
+    )
+    parser.add_argument(
+        "--grace",
+        type=float,
+        default=None,
+        help="seconds without a beat before a run goes to another worker (stored with the study; default 5 heartbeats)",
+    )
+    parser.add_argument("--docs", type=Path, default=None, help="report: also rewrite the study's block in this file")
+    parser.add_argument("--readme", type=Path, default=None, help="report: also rewrite the study's table in this file")
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        metavar="PATTERN",
+        default=None,
+        help="run: queue and train only the runs whose key (<group>/<variant>/seed_<s>) matches a pattern, e.g. "
+        "'*/seed_2'; work: take only those",
+    )
+    args = parser.parse_args(argv)
+    try:
+        study = Study.load(args.study)
+        if args.only:
+            select(study, args.only)
+    except (ValueError, FileNotFoundError) as error:
+        parser.error(str(error))
+    if args.command in ("run", "work"):
+        try:
+            check_tasks(study)
+        except RuntimeError as error:
+            raise SystemExit(str(error)) from None
+    storage = args.storage or default_storage(study, args.runs)
+    if args.command == "report":
+        text = report(study)
+        if args.docs is not None:
+            update_docs(study, text, args.docs)
+        if args.readme is not None:
+            update_readme(study, args.readme)
+        print(text)
+        return
+    if args.command == "status":
+        print(status(study, storage, args.runs))
+        return
+    try:
+        queue = open_queue(study, storage, args.heartbeat, args.grace)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
+    if args.command == "work":
+        finished = work(study, storage, args.runs, only=args.only)
+        print(f"[{study.name}] worker {worker_name()}: {finished} runs finished")
+        return
+    added = enqueue(study, queue, args.only)
+    print(
+        f"[{study.name}] queued {len(added)} runs on {storage} (beats every {queue.heartbeat:g} s, grace {queue.grace:g} s); "
+        f"starting {args.workers} workers"
+    )
+    worker = [sys.executable, "-m", "sb3_conther.study", "work", str(args.study), "--runs", str(args.runs)]
+    worker += ["--storage", storage]
+    worker += ["--only", *args.only] if args.only else []
+    processes = [subprocess.Popen(worker) for _ in range(max(1, args.workers))]
+    codes = [process.wait() for process in processes]
+    print(report(study))
+    print(status(study, storage, args.runs))
+    if any(codes):
+        raise SystemExit(f"a worker exited with {codes}; run the same command again to continue")
+
+
+if __name__ == "__main__":
+    main()

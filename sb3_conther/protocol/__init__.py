@@ -1,0 +1,1 @@
+"""The paper's epoch protocol: the validating, checkpointing callback and the checkpoints it writes."""
