@@ -183,10 +183,10 @@ def per_seed(name: str, group: str, ours: str, other: str) -> list[str]:
     return [f"{x:.3f}" for x in a] + [f"{x:.3f}" for x in b] + [pp(x - y) for x, y in zip(a, b, strict=True)]
 
 
-def decomposition_seed0(cell: str) -> dict[str, float]:
-    """Seed 0 of a decomposition cell (its own CSV, or reach's for a reused corner): success, final, last actor loss."""
+def decomposition_seed0(cell: str, seed: int = 0) -> dict[str, float]:
+    """Seed 0 (or another) of a decomposition cell (its own CSV, or reach's for a reused corner): success, final, last actor loss."""
     (variant,) = load("decomposition").group_variants(cell)
-    run = runs("decomposition", cell, variant)[0]
+    run = runs("decomposition", cell, variant)[seed]
     return {**study.run_metrics(run), "actor_loss": float(run["actor_loss"][-1])}
 
 
@@ -347,6 +347,24 @@ CLAIMS = [
         "with TD3's loss and targets: {} against {} on seed 0",
         lambda: [f"{decomposition_seed0(c)['success']:.3f}" for c in ("mlp_ln-td3-delayed", "mlp-td3-delayed")],
     ),
+    Claim(
+        "with the paper's loss and per-episode targets, {} against {}, and with delayed targets {} against {}",
+        lambda: [
+            f"{decomposition_seed0(c)['success']:.3f}"
+            for c in ("mlp_ln-paper-episode", "mlp-paper-episode", "mlp_ln-paper-delayed", "mlp-paper-delayed")
+        ],
+    ),
+    Claim(
+        "{} on seed 0, {} over the same MLP on one step",
+        lambda: [
+            f"{decomposition_seed0('mlp_stack6-paper-episode')['success']:.3f}",
+            f"{100 * (decomposition_seed0('mlp_stack6-paper-episode')['success'] - decomposition_seed0('mlp-paper-episode')['success']):+.1f}",
+        ],
+    ),
+    Claim(
+        "Seed 1 disagrees there: the transformer on one token with TD3's loss and delayed targets reached {}",
+        lambda: [f"{decomposition_seed0('transformer-td3-delayed', seed=1)['success']:.3f}"],
+    ),
     # tqc
     Claim(
         "The context run took {}x the wall time ({} against {} min)",
@@ -452,9 +470,9 @@ class Allowed:
 
 
 ALLOWED = [
-    Allowed("+38.46", "the paper's CONTHER-v1 gain over the mean of the other four variants", "sb3_conther/study.py"),
-    Allowed("+28.21", "the paper's CONTHER-v1 gain over TD3+HER", "sb3_conther/study.py"),
-    Allowed("final-step success >= 0.9", "the threshold of the tables' last column, a definition", "sb3_conther/study.py"),
+    Allowed("+38.46", "the paper's CONTHER-v1 gain over the mean of the other four variants", "sb3_conther/experiments/study.py"),
+    Allowed("+28.21", "the paper's CONTHER-v1 gain over TD3+HER", "sb3_conther/experiments/study.py"),
+    Allowed("final-step success >= 0.9", "the threshold of the tables' last column, a definition", "sb3_conther/experiments/study.py"),
     Allowed("at 0.7 % of a run's wall time", "measured by benchmarks/run_overhead.py on one machine, not a study's run"),
     Allowed("about 2.2x", "arithmetic: sampling noise shrinks as sqrt(50 / 10) = 2.24"),
     Allowed("success radii 0.05 and 0.02 m", "the regimes study's success thresholds, env settings", "studies/regimes.yml"),
