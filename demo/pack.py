@@ -1,7 +1,7 @@
 """
 Pack a finished CONTHER-v1 run into ``demo/`` as rl_zoo3's trained agents are laid out (``<algo>/<env>_1/``).
 
-    python demo/pack.py runs/demo_train/conther_v1/seed_0 demo
+    python demo/pack.py runs/demo_train/UR3Reach-v0/conther_v1/seed_0 demo
 
 The model is saved again without its optimisers' moments (the half of the zip that only training
 needs), so that it stays a few MB; its networks are the run's, bit for bit. ``config.yml`` and
@@ -59,7 +59,7 @@ def pack(run: Path, out: Path) -> Path:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run", type=Path, help="the run folder (compare's <out>/conther_v1/seed_<s>)")
+    parser.add_argument("run", type=Path, help="the run folder (compare's <out>/<env>/conther_v1/seed_<s>)")
     parser.add_argument("out", type=Path, help="where to put <algo>/<env>_1/")
     args = parser.parse_args()
     path = pack(args.run, args.out)

@@ -1,4 +1,4 @@
-"""The package's layers: the core imports no tooling and no simulator, no module imports upward, and no import cycle hides in a function."""
+"""The package's layers: the core imports no tooling and no simulator, nothing imports upward or inside a function."""
 
 from __future__ import annotations
 

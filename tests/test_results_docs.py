@@ -183,8 +183,11 @@ def per_seed(name: str, group: str, ours: str, other: str) -> list[str]:
     return [f"{x:.3f}" for x in a] + [f"{x:.3f}" for x in b] + [pp(x - y) for x, y in zip(a, b, strict=True)]
 
 
+STUDY_PY = "sb3_conther/experiments/study.py"
+
+
 def decomposition_seed0(cell: str, seed: int = 0) -> dict[str, float]:
-    """Seed 0 (or another) of a decomposition cell (its own CSV, or reach's for a reused corner): success, final, last actor loss."""
+    """A seed (0 unless given) of a decomposition cell (its CSV, or reach's for a reused corner): metrics, last actor loss."""
     (variant,) = load("decomposition").group_variants(cell)
     run = runs("decomposition", cell, variant)[seed]
     return {**study.run_metrics(run), "actor_loss": float(run["actor_loss"][-1])}
@@ -358,7 +361,10 @@ CLAIMS = [
         "{} on seed 0, {} over the same MLP on one step",
         lambda: [
             f"{decomposition_seed0('mlp_stack6-paper-episode')['success']:.3f}",
-            f"{100 * (decomposition_seed0('mlp_stack6-paper-episode')['success'] - decomposition_seed0('mlp-paper-episode')['success']):+.1f}",
+            pp(
+                decomposition_seed0("mlp_stack6-paper-episode")["success"]
+                - decomposition_seed0("mlp-paper-episode")["success"]
+            ),
         ],
     ),
     Claim(
@@ -470,9 +476,9 @@ class Allowed:
 
 
 ALLOWED = [
-    Allowed("+38.46", "the paper's CONTHER-v1 gain over the mean of the other four variants", "sb3_conther/experiments/study.py"),
-    Allowed("+28.21", "the paper's CONTHER-v1 gain over TD3+HER", "sb3_conther/experiments/study.py"),
-    Allowed("final-step success >= 0.9", "the threshold of the tables' last column, a definition", "sb3_conther/experiments/study.py"),
+    Allowed("+38.46", "the paper's CONTHER-v1 gain over the mean of the other four variants", STUDY_PY),
+    Allowed("+28.21", "the paper's CONTHER-v1 gain over TD3+HER", STUDY_PY),
+    Allowed("final-step success >= 0.9", "the threshold of the tables' last column, a definition", STUDY_PY),
     Allowed("at 0.7 % of a run's wall time", "measured by benchmarks/run_overhead.py on one machine, not a study's run"),
     Allowed("about 2.2x", "arithmetic: sampling noise shrinks as sqrt(50 / 10) = 2.24"),
     Allowed("success radii 0.05 and 0.02 m", "the regimes study's success thresholds, env settings", "studies/regimes.yml"),

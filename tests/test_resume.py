@@ -33,7 +33,7 @@ def run_until_checkpoint(out: Path, epoch: int) -> None:
     process = subprocess.Popen(
         [*COMPARE, "--out", str(out)], env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
     )
-    checkpoint = out / "conther_v1" / "seed_3" / "checkpoints" / f"epoch_{epoch:04d}"
+    checkpoint = out / "UR3Reach-v0" / "conther_v1" / "seed_3" / "checkpoints" / f"epoch_{epoch:04d}"
     deadline = time.monotonic() + 600
     while not checkpoint.is_dir():
         assert process.poll() is None, "the run ended before it was killed"
@@ -44,7 +44,7 @@ def run_until_checkpoint(out: Path, epoch: int) -> None:
 
 
 def epochs_csv(out: Path) -> list[dict[str, str]]:
-    paths = sorted((out / "conther_v1" / "seed_3").glob("conther/UR3Reach-v0_*/epochs.csv"))
+    paths = sorted((out / "UR3Reach-v0" / "conther_v1" / "seed_3").glob("conther/UR3Reach-v0_*/epochs.csv"))
     with open(paths[-1], newline="") as file:
         return list(csv.DictReader(file))
 
@@ -61,16 +61,16 @@ def assert_same_epochs(resumed: list[dict[str, str]], reference: list[dict[str, 
 def reference(tmp_path_factory: pytest.TempPathFactory) -> list[dict[str, str]]:
     out = tmp_path_factory.mktemp("uninterrupted")
     run(out)
-    assert not (out / "conther_v1" / "seed_3" / "checkpoints").exists()  # removed when the run ends normally
+    assert not (out / "UR3Reach-v0" / "conther_v1" / "seed_3" / "checkpoints").exists()  # removed when the run ends normally
     return epochs_csv(out)
 
 
 def test_killed_after_epoch_2_resumes_to_the_same_epochs(tmp_path: Path, reference: list[dict[str, str]]) -> None:
     run_until_checkpoint(tmp_path, 2)
-    checkpoints = tmp_path / "conther_v1" / "seed_3" / "checkpoints"
+    checkpoints = tmp_path / "UR3Reach-v0" / "conther_v1" / "seed_3" / "checkpoints"
     (checkpoints / "epoch_0003.tmp").mkdir(exist_ok=True)  # as a kill while saving leaves it: never loaded
     result = run(tmp_path)
-    log = (tmp_path / "conther_v1" / "seed_3" / "train.log").read_text()
+    log = (tmp_path / "UR3Reach-v0" / "conther_v1" / "seed_3" / "train.log").read_text()
     assert "resuming from the end of epoch 2" in log or "resuming from the end of epoch 3" in log, log[-2000:]
     assert "done before" not in result.stdout
     assert_same_epochs(epochs_csv(tmp_path), reference)
@@ -78,12 +78,12 @@ def test_killed_after_epoch_2_resumes_to_the_same_epochs(tmp_path: Path, referen
 
 def test_corrupt_checkpoint_falls_back_to_the_epoch_before(tmp_path: Path, reference: list[dict[str, str]]) -> None:
     run_until_checkpoint(tmp_path, 2)
-    checkpoints = tmp_path / "conther_v1" / "seed_3" / "checkpoints"
+    checkpoints = tmp_path / "UR3Reach-v0" / "conther_v1" / "seed_3" / "checkpoints"
     newest = sorted(checkpoints.glob("epoch_[0-9][0-9][0-9][0-9]"))[-1]
     buffer = newest / "buffer.pkl"
     buffer.write_bytes(buffer.read_bytes()[: buffer.stat().st_size // 2])  # half-written
     run(tmp_path)
-    log = (tmp_path / "conther_v1" / "seed_3" / "train.log").read_text()
+    log = (tmp_path / "UR3Reach-v0" / "conther_v1" / "seed_3" / "train.log").read_text()
     assert f"{newest.name}/buffer.pkl does not match its checksum" in log, log[-2000:]
     epoch_before = int(newest.name.split("_")[1]) - 1
     assert f"resuming from the end of epoch {epoch_before}" in log
@@ -96,7 +96,7 @@ def test_stops_when_solved(tmp_path: Path) -> None:
 
     import conther_envs  # noqa: F401
     from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper, EpochEvalCallback
-    from sb3_conther.compare import finished
+    from sb3_conther.experiments.runs import finished
 
     # A 5 m threshold: every step of every episode succeeds, so epochs 1-3 are all "solved".
     env = ContextWindowWrapper(gym.make("UR3Reach-v0", distance_threshold=5.0), context_len=2)

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 import yaml
 
-from sb3_conther import compare, study
+from sb3_conther import study
+from sb3_conther.experiments.runs import read_epochs
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -162,7 +163,7 @@ def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
     # The table is the CSVs': recompute the paper's metric by hand.
     summary = (tmp_path / "results" / "summary.md").read_text()
     for variant, label in (("conther_v1", "CONTHER-v1"), ("sb3_td3_her", "SB3 TD3+HER (MultiInputPolicy)")):
-        values = compare.read_epochs(results / variant / "seed_0.csv")
+        values = read_epochs(results / variant / "seed_0.csv")
         line = next(line for line in summary.splitlines() if line.startswith(f"| {label} |"))
         assert f"| {np.mean(values['success_rate']):.3f} |" in line
     assert (tmp_path / "results" / "UR3Reach-v0.png").stat().st_size > 10_000

@@ -20,7 +20,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import conther_envs  # noqa: F401
 from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper, EpochEvalCallback
-from sb3_conther.compare import VARIANTS
+from sb3_conther.experiments.runs import PAPER_VARIANTS, label, read_epochs
 from sb3_conther.zoo import _resolve_buffer_class, convert_context_params, register
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -51,8 +51,8 @@ def test_yaml_files_resolve() -> None:
     # sb3_td3_her.yml (SB3's own TD3 + HER, for the studies) in tests/test_study.py.
     # sb3_tqc_her.yml (TQC + HER, MultiInputPolicy) in tests/test_study.py too.
     others = {"sac_context", "tqc_context", "sb3_td3_her", "sb3_tqc_her"}
-    assert {p.stem for p in HYPERPARAMS.glob("*.yml")} - others == set(VARIANTS)
-    for path in (HYPERPARAMS / f"{name}.yml" for name in VARIANTS):
+    assert {p.stem for p in HYPERPARAMS.glob("*.yml")} - others == set(PAPER_VARIANTS)
+    for path in (HYPERPARAMS / f"{name}.yml" for name in PAPER_VARIANTS):
         with open(path) as file:
             config = yaml.load(file, Loader=yaml.UnsafeLoader)
         # The variants of studies/fetch.yml also carry gymnasium-robotics' FetchReach-v4.
@@ -121,25 +121,37 @@ def comparison(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def table_rows(summary: Path) -> dict[str, list[str]]:
+    """The cells of a study table's rows, by variant label."""
+    rows = [line.strip("|").split(" | ") for line in summary.read_text().splitlines() if line.startswith("| ")]
+    return {cells[0].strip(): [cell.strip() for cell in cells[1:]] for cells in rows[1:]}
+
+
 def test_comparison_writes_figure_and_table(comparison: Path) -> None:
+    """A one-group study: its runs in <out>/<env>/<variant>/seed_<s>, its CSVs in <out>/results, the study's table."""
     assert (comparison / "UR3Reach-v0_comparison.png").stat().st_size > 10_000
-    with open(comparison / "UR3Reach-v0_summary.csv", newline="") as file:
-        rows = {row["variant"]: row for row in csv.DictReader(file)}
-    assert set(rows) == set(VARIANTS.values())
-    for variant, row in rows.items():
-        assert float(row["seeds"]) == 2
-        assert 0.0 <= float(row["success_rate"]) <= 1.0
-        gain = 100 * (float(rows["CONTHER-v1"]["success_rate"]) - float(row["success_rate"]))
-        assert float(row["v1_gain_pp"]) == pytest.approx(gain), variant
-    for variant in VARIANTS:
+    rows = table_rows(comparison / "UR3Reach-v0_summary.md")
+    assert set(rows) == {label(v) for v in PAPER_VARIANTS}
+    success = {}
+    for variant in PAPER_VARIANTS:
+        per_seed = []
         for seed in (0, 1):
-            (path,) = (comparison / variant / f"seed_{seed}").glob("*/*/epochs.csv")
+            (path,) = (comparison / "UR3Reach-v0" / variant / f"seed_{seed}").glob("*/*/epochs.csv")
             with open(path, newline="") as file:
                 epochs = list(csv.DictReader(file))
             assert [int(float(r["epoch"])) for r in epochs] == [1, 2]
             assert [int(float(r["episodes"])) for r in epochs] == [2, 4]
             # Training ran by epoch 2 (learning_starts is two episodes): both losses are numbers.
             assert np.isfinite(float(epochs[1]["critic_loss"])) and np.isfinite(float(epochs[1]["actor_loss"]))
+            # The copy the report reads is the run's own CSV.
+            exported = comparison / "results" / "UR3Reach-v0" / variant / f"seed_{seed}.csv"
+            assert exported.read_text() == path.read_text()
+            per_seed.append(np.mean([float(r["success_rate"]) for r in epochs]))  # the last 5 of 2 epochs
+        success[variant] = float(np.mean(per_seed))
+        seeds, rate = rows[label(variant)][:2]
+        assert seeds == "2 (0, 1)" and rate.startswith(f"{success[variant]:.3f}"), (variant, rows[label(variant)])
+    gain = 100 * (success["conther_v1"] - success["td3_her"])
+    assert f"- CONTHER-v1 over TD3+HER: {gain:+.1f}" in (comparison / "UR3Reach-v0_summary.md").read_text()
     # Started again, it keeps the finished runs.
     command = [sys.executable, "-m", "sb3_conther.compare", "--env", "UR3Reach-v0", "--seeds", "0", "1"]
     command += ["--epochs", "2", "--episodes-per-epoch", "2", "--eval-episodes", "1", "--out", str(comparison)]
@@ -148,27 +160,28 @@ def test_comparison_writes_figure_and_table(comparison: Path) -> None:
     assert again.stdout.count("done before, kept") == 10
 
 
-def test_report_recomputes_the_table_from_the_exported_csvs(comparison: Path) -> None:
-    """The committed layout (results/<variant>/seed_<s>.csv) alone gives the comparison's own table."""
+def test_report_recomputes_the_table_from_the_exported_csvs(comparison: Path, tmp_path: Path) -> None:
+    """The committed layout (results/<env>/<variant>/seed_<s>.csv) alone gives the comparison's own table."""
     exported = sorted(p.relative_to(comparison / "results") for p in (comparison / "results").rglob("*.csv"))
-    assert [str(p) for p in exported] == sorted(f"{v}/seed_{s}.csv" for v in VARIANTS for s in (0, 1))
-    command = [sys.executable, "-m", "sb3_conther.compare", "--env", "UR3Reach-v0", "--seeds", "0", "1", "--last", "2"]
+    assert [str(p) for p in exported] == sorted(f"UR3Reach-v0/{v}/seed_{s}.csv" for v in PAPER_VARIANTS for s in (0, 1))
+    # The protocol the runs had (for the table's caption); the epochs come from the CSVs.
+    command = [sys.executable, "-m", "sb3_conther.compare", "--env", "UR3Reach-v0", "--seeds", "0", "1"]
+    command += ["--episodes-per-epoch", "2", "--eval-episodes", "1"]
     result = subprocess.run([*command, "--report", str(comparison / "results")], capture_output=True, text=True, env=ENV)
     assert result.returncode == 0, result.stderr[-2000:]
-    with open(comparison / "UR3Reach-v0_summary.csv") as file:
-        trained = {row["variant"]: row for row in csv.DictReader(file)}
-    with open(comparison / "results" / "UR3Reach-v0_summary.csv") as file:
-        reported = {row["variant"]: row for row in csv.DictReader(file)}
-    assert set(reported) == set(trained) == set(VARIANTS.values())
-    for variant, row in trained.items():
-        for key in ("success_rate", "final_success_rate", "mean_reward"):
-            assert float(reported[variant][key]) == pytest.approx(float(row[key]))
+    trained = (comparison / "UR3Reach-v0_summary.md").read_text()
+    assert (comparison / "results" / "UR3Reach-v0_summary.md").read_text() == trained
     assert (comparison / "results" / "UR3Reach-v0_comparison.png").stat().st_size > 10_000
+    epochs = read_epochs(comparison / "results" / "UR3Reach-v0" / "td3" / "seed_0.csv")
+    assert len(epochs["epoch"]) == 2
+    # A folder without the task's CSVs is refused with what it looked for.
+    empty = subprocess.run([*command, "--report", str(tmp_path)], capture_output=True, text=True, env=ENV)
+    assert empty.returncode != 0 and "no results under" in empty.stderr
 
 
-@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize("variant", PAPER_VARIANTS)
 def test_enjoy_each_variant(comparison: Path, variant: str) -> None:
-    folder = comparison / variant / "seed_0"
+    folder = comparison / "UR3Reach-v0" / variant / "seed_0"
     result = zoo("enjoy", "--algo", "conther", "--env", "UR3Reach-v0", "-f", str(folder), "-n", "100", "--no-render")
     assert "Success rate" in result.stdout and "Episode Length 50" in result.stdout
 

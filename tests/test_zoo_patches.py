@@ -21,9 +21,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 import conther_envs  # noqa: F401
 from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper
-from sb3_conther.zoo import patches as zoo_patches
 from sb3_conther.core.wrappers import window_len_of
 from sb3_conther.zoo import ContextExperimentManager, register, sample_context_params
+from sb3_conther.zoo import patches as zoo_patches
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}

@@ -473,7 +473,8 @@ class ContextHerReplayBuffer(HerReplayBuffer):
 
 def _stored_bytes(space: spaces.Dict, rows: int) -> int:
     """Bytes of the observations and next observations a Dict buffer of ``rows`` rows allocates for ``space``."""
-    return 2 * rows * sum(int(np.prod(sub.shape)) * np.dtype(sub.dtype).itemsize for sub in space.spaces.values())
+    sizes = [int(np.prod(sub.shape or ())) * np.dtype(sub.dtype).itemsize for sub in space.spaces.values()]
+    return 2 * rows * sum(sizes)
 
 
 def check_replay_buffer_class(buffer_class: type | None, observation_space: spaces.Space) -> None:

@@ -9,7 +9,7 @@
 A study file (``studies/*.yml``) names its runs; ``run`` queues every one of them that has not finished
 (not complete in the queue, and no CSV with all its epochs in the results), or those that ``--only``
 selects, and starts workers that take runs from the queue in the study's order. Each run is one
-rl_zoo3's ``train`` (``python -m sb3_conther``) through :func:`sb3_conther.compare.run_one`, in
+rl_zoo3's ``train`` (``python -m sb3_conther``) through :class:`sb3_conther.experiments.runs.Run`, in
 ``<runs>/<study>/<group>/<variant>/seed_<s>``, checkpointed at every epoch end; when it finishes, its
 ``epochs.csv`` is copied to ``<results>/<group>/<variant>/seed_<s>.csv`` (with a small ``.json`` of its
 compute), the files a study keeps in git.
@@ -40,32 +40,27 @@ import os
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from fnmatch import fnmatchcase
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
+import gymnasium as gym
+import mujoco
 import numpy as np
 import yaml
 from sqlalchemy.exc import OperationalError
 
 from sb3_conther.data import HYPERPARAMS, STUDIES
-from sb3_conther.experiments import compare
+from sb3_conther.experiments import runs as runner
 from sb3_conther.experiments.run_queue import Claim, Heartbeat, RunQueue, worker_name
+from sb3_conther.experiments.runs import VARIANTS, Run, label
 from sb3_conther.protocol.checkpoint import latest_checkpoint
 
-#: Variants beyond the paper's five, each with the algorithm it runs under.
-EXTRA_VARIANTS = {
-    "sb3_td3_her": "SB3 TD3+HER (MultiInputPolicy)",
-    "tqc_context": "TQC + context (K=6)",
-    "sb3_tqc_her": "TQC+HER (MultiInputPolicy)",
-    "sac_context": "SAC + context (K=6)",
-}
-LABELS = {**compare.VARIANTS, **EXTRA_VARIANTS}
 #: Algorithm per variant where it is not CONTHER (the paper's actor loss).
-VARIANT_ALGOS = {"sb3_td3_her": "td3", "tqc_context": "tqc", "sb3_tqc_her": "tqc", "sac_context": "sac"}
+VARIANT_ALGOS = {key: variant.algo for key, variant in VARIANTS.items() if variant.algo != "conther"}
 #: Pairs whose difference in the paper's metric each group's table reports when both ran: (ours, baseline).
 PAIRS = (("conther_v1", "td3_her"), ("conther_v1", "sb3_td3_her"), ("tqc_context", "sb3_tqc_her"))
 #: The paper's baselines, against whose mean and best CONTHER-v1's gain is reported (section IV-B).
@@ -81,6 +76,7 @@ STUDY_KEYS = {
     "groups",
     "factors",
     "contrasts",
+    "stop_when_solved",
 }
 GROUP_KEYS = {"name", "task", "variants", "seeds", "env_kwargs", "epochs", "algo", "overrides", "reuse", "levels"}
 DOCS_BEGIN, DOCS_END = "<!-- study {name}: begin (python -m sb3_conther.study report) -->", "<!-- study {name}: end -->"
@@ -126,6 +122,18 @@ class Study:
     contrasts: list[tuple[str, str]] = field(default_factory=list)
     #: Groups whose runs another study already holds: group name -> that study's ``<results>/<group>`` folder.
     reused: dict[str, Path] = field(default_factory=dict)
+    #: A run ends once final-step success has been 1.0 for this many epochs in a row (None: every epoch).
+    stop_when_solved: int | None = None
+
+    def group_runs(self, runs: Path, group: str) -> Path:
+        """The folder of a group's run folders, ``<runs>/<study>/<group>``."""
+        return runs / self.name / group
+
+    def run(self, cell: Cell, threads: int = 1, progress: bool = False) -> Run:
+        """The training process of ``cell`` under this study's protocol."""
+        overrides = (*self.overrides, *cell.overrides)
+        return Run(cell.task, cell.variant, cell.seed, cell.algo, cell.epochs, self.hyperparams, self.episodes_per_epoch,
+                   self.eval_episodes, cell.env_kwargs, overrides, self.stop_when_solved, threads, progress)  # fmt: skip
 
     def group_results(self, group: str) -> Path:
         """The folder of a group's CSVs: ``<results>/<group>``, or the other study's folder it reuses."""
@@ -166,6 +174,7 @@ class Study:
             hyperparams=hyperparams if hyperparams.is_absolute() else root / hyperparams,
             overrides=[str(item) for item in spec.get("overrides", [])],
             factors={str(name): [str(level) for level in levels] for name, levels in (spec.get("factors") or {}).items()},
+            stop_when_solved=spec.get("stop_when_solved"),
         )
         for group in study.groups:
             if isinstance(group, dict) and group.get("reuse"):
@@ -218,7 +227,7 @@ class Study:
             if unknown:
                 raise ValueError(f"{where}: unknown keys {sorted(unknown)}; a group has {sorted(GROUP_KEYS)}")
             task = str(group["task"])
-            epochs = group.get("epochs", self.epochs) or compare.PAPER_EPOCHS.get(task, 20)
+            epochs = group.get("epochs", self.epochs) or runner.PAPER_EPOCHS.get(task, 20)
             env_kwargs = tuple(sorted((group.get("env_kwargs") or {}).items()))
             overrides = group.get("overrides") or []
             if not isinstance(overrides, list) or not all(isinstance(item, str) and ":" in item for item in overrides):
@@ -284,7 +293,7 @@ def committed_csv(study: Study, cell: Cell) -> Path:
 def committed(study: Study, cell: Cell) -> bool:
     """Whether the results already hold every epoch of ``cell``: the run is done, wherever it ran."""
     path = committed_csv(study, cell)
-    return path.is_file() and len(compare.read_epochs(path).get("epoch", [])) >= cell.epochs
+    return path.is_file() and runner.complete(runner.read_epochs(path), cell.epochs, study.stop_when_solved)
 
 
 def select(study: Study, only: Sequence[str] | None) -> list[Cell]:
@@ -334,51 +343,47 @@ def run_cell(
     threads: int = 1,
     should_stop: Callable[[], str | None] | None = None,
     publish: Callable[[float], bool] | None = None,
+    progress: bool = False,
+    say: Callable[[str], None] | None = None,
 ) -> float:
     """
     Train (or continue, or keep) one run, copy its CSV into the results, return its last-5 success rate.
 
-    :param should_stop: Polled while the run trains; a reason stops the training (``compare.RunStopped``).
+    :param runs: The folder of the study's run folders (``--runs``): the run trains in
+        ``<runs>/<study>/<group>/<variant>/seed_<s>``.
+    :param should_stop: Polled while the run trains; a reason stops the training (``runs.RunStopped``).
     :param publish: Called with the success rate once the run has finished, before its CSV is copied into
         the results; False keeps the results as they are (a worker that no longer holds the run).
+    :param progress: Train in the foreground, with rl_zoo3's progress bar.
+    :param say: Told what became of the run (trained, kept).
     """
     if cell.group in study.reused:
         raise RuntimeError(f"{cell.key} reuses the runs in {study.reused[cell.group]}; train it in the study that holds them")
-    args = SimpleNamespace(
-        out=runs / study.name / cell.group,
-        algo=cell.algo,
-        env=cell.task,
-        hyperparams=study.hyperparams,
-        threads=threads,
-        env_kwargs=[f"{key}:{value!r}" for key, value in cell.env_kwargs] or None,
-        episodes_per_epoch=study.episodes_per_epoch,
-        eval_episodes=study.eval_episodes,
-        stop_when_solved=None,
-        buffer_size=None,
-        progress=False,
-        extra_hyperparams=[*study.overrides, *cell.overrides],
-    )
-    n_timesteps = cell.epochs * study.episodes_per_epoch * compare.episode_steps(cell.task)
-    folder = compare.run_dir(args.out, cell.variant, cell.seed)
-    if committed(study, cell) and not compare.finished(folder, cell.epochs):
+    run = study.run(cell, threads, progress)
+    folder = runner.run_dir(study.group_runs(runs, cell.group), cell.variant, cell.seed)
+    if committed(study, cell) and not runner.finished(folder, cell.epochs, study.stop_when_solved):
         # Queued before its CSV came in from elsewhere (another machine, a pull): the results decide.
-        value = float(np.mean(compare.read_epochs(committed_csv(study, cell))["success_rate"][-5:]))
+        value = float(np.mean(runner.read_epochs(committed_csv(study, cell))["success_rate"][-5:]))
         if publish is not None:
             publish(value)
         return value
     resumes_from = resume_epoch(folder)
     gflops = matmul_gflops()
     start = time.perf_counter()
-    message = compare.run_one(args, cell.variant, cell.seed, n_timesteps, cell.epochs, should_stop)  # type: ignore[arg-type]
+    message = run.train(folder, should_stop)
     wall = time.perf_counter() - start
-    found = compare.find_epochs(folder)
-    values = compare.read_epochs(found) if found is not None else {}
-    if len(values.get("epoch", [])) < cell.epochs:
+    if say is not None:
+        say(message)
+    found = runner.find_epochs(folder)
+    values = runner.read_epochs(found) if found is not None else {}
+    if found is None or not runner.complete(values, cell.epochs, study.stop_when_solved):
         raise RuntimeError(f"{cell.key}: {len(values.get('epoch', []))} of {cell.epochs} epochs after training; see {folder}")
     value = float(np.mean(values["success_rate"][-5:]))
     if publish is not None and not publish(value):
         return value
-    (written,) = compare.export_results(args.out, study.results / cell.group, [cell.variant], [cell.seed])
+    written = committed_csv(study, cell)
+    written.parent.mkdir(parents=True, exist_ok=True)
+    written.write_text(found.read_text())
     compute = written.with_suffix(".json")
     if "trained" in message or not compute.is_file():  # a kept run keeps the compute of its training
         # A resumed run's wall time covers the epochs after its checkpoint only: say how many.
@@ -455,7 +460,7 @@ def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs
 
     try:
         value = run_cell(study, cell, runs, should_stop=beats.lost, publish=publish)
-    except compare.RunStopped as stopped:
+    except runner.RunStopped as stopped:
         print(f"[{study.name}] {claim.key}: stopped, {stopped}; nothing of it is written to the results", flush=True)
         return False
     except RuntimeError as error:
@@ -520,17 +525,21 @@ def run_metrics(values: dict[str, np.ndarray], last: int = 5, threshold: float =
 
 
 def read_results(
-    folder: Path, epochs: int, variants: Sequence[str] | None = None
+    folder: Path, epochs: int, variants: Sequence[str] | None = None, stop_when_solved: int | None = None
 ) -> tuple[dict[str, dict[int, dict[str, np.ndarray]]], list[str]]:
-    """Finished runs per variant and seed from ``<folder>/<variant>/seed_<s>.csv`` (of ``variants``), and the partial ones."""
+    """
+    Finished runs per variant and seed from ``<folder>/<variant>/seed_<s>.csv`` (of ``variants``), and the partial ones.
+
+    A run is finished with all its epochs (cut to ``epochs``), or stopped solved under ``stop_when_solved``.
+    """
     finished: dict[str, dict[int, dict[str, np.ndarray]]] = {}
     partial = []
     for path in sorted(folder.glob("*/seed_*.csv")):
-        values = compare.read_epochs(path)
+        values = runner.read_epochs(path)
         variant, seed = path.parent.name, int(path.stem.removeprefix("seed_"))
         if variants is not None and variant not in variants:
             continue
-        if values and len(values["epoch"]) >= epochs:
+        if values and runner.complete(values, epochs, stop_when_solved):
             finished.setdefault(variant, {})[seed] = {key: value[:epochs] for key, value in values.items()}
         else:
             partial.append(f"{variant}/seed_{seed} ({len(values.get('epoch', []))} of {epochs} epochs)")
@@ -546,14 +555,14 @@ def _fmt(mean: float, low: float, high: float, digits: int = 3, sign: bool = Fal
     return f"{number} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
-def _order(variants: Sequence[str]) -> list[str]:
-    known = list(LABELS)
+def ordered_variants(variants: Sequence[str]) -> list[str]:
+    known = list(VARIANTS)
     return sorted(variants, key=lambda v: (known.index(v) if v in known else len(known), v))
 
 
 def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5) -> tuple[str, dict[str, Any]]:
     """The Markdown table of one group, from its CSVs alone, and the numbers behind it."""
-    finished, partial = read_results(study.group_results(group), epochs, study.group_variants(group))
+    finished, partial = read_results(study.group_results(group), epochs, study.group_variants(group), study.stop_when_solved)
     name = f"**{task}**" if group == task else f"**{group}** ({task})"
     lines = [
         f"{name}: {epochs} epochs of {study.episodes_per_epoch} episodes, "
@@ -565,7 +574,7 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
     ]
     numbers: dict[str, Any] = {}
     per_variant: dict[str, dict[str, np.ndarray]] = {}
-    for variant in _order(list(finished)):
+    for variant in ordered_variants(list(finished)):
         runs = finished[variant]
         metrics = [run_metrics(runs[seed], last) for seed in sorted(runs)]
         arrays = {key: np.array([m[key] for m in metrics]) for key in metrics[0]}
@@ -584,7 +593,7 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
         else:
             cells.append(f"not by epoch {epochs} (0/{len(to)})")
         seeds = ", ".join(str(seed) for seed in sorted(runs))
-        lines.append(f"| {LABELS.get(variant, variant)} | {len(runs)} ({seeds}) | " + " | ".join(cells) + " |")
+        lines.append(f"| {label(variant)} | {len(runs)} ({seeds}) | " + " | ".join(cells) + " |")
     gains = []
     # The paper's two headline numbers are for point reaching on its UR3 (our UR3Reach-v0, any servo);
     # on other tasks the gains are shown without them.
@@ -599,7 +608,7 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
 
         gain = float(over_mean(v1, *others))
         numbers["gain_over_mean_pp"] = gain
-        names = ", ".join(LABELS[b] for b in baselines)
+        names = ", ".join(label(b) for b in baselines)
         gains.append(
             f"- CONTHER-v1 over the mean of {names}: "
             f"{_fmt(gain, *bootstrap_interval([v1, *others], over_mean), 1, True)} pp"
@@ -616,7 +625,7 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
             numbers["gain_over_" + other + "_pp" if ours == "conther_v1" else f"gain_{ours}_over_{other}_pp"] = gain
             paper = " (paper: +28.21)" if (ours, other) == ("conther_v1", "td3_her") and on_paper_task else ""
             interval = _fmt(gain, *bootstrap_interval([a, b], diff), 1, True)
-            gains.append(f"- {LABELS[ours]} over {LABELS[other]}: {interval} pp{paper}")
+            gains.append(f"- {label(ours)} over {label(other)}: {interval} pp{paper}")
     if not per_variant:  # nothing finished: the caption alone, no table without rows
         lines = lines[:1]
     if gains:
@@ -631,14 +640,33 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
     return "\n".join(lines), numbers
 
 
+#: The studies' figure: success against env steps.
+SUCCESS_PANELS = (("success_rate", "success rate (validation transitions)"), ("final_success_rate", "final-step success"))
+#: The paper's panels (its Fig. 4), against epochs: what ``compare`` draws.
+PAPER_PANELS = (
+    ("actor_loss", "actor loss"),
+    ("critic_loss", "critic loss"),
+    ("mean_reward", "mean reward"),
+    ("success_rate", "success rate (validation transitions)"),
+)
+
+
 def plot_curves(
-    study: Study, curves: dict[str, list[dict[str, np.ndarray]]], title: str, path: Path, bands: bool = True
+    study: Study,
+    curves: dict[str, list[dict[str, np.ndarray]]],
+    title: str,
+    path: Path,
+    bands: bool = True,
+    panels: Sequence[tuple[str, str]] = SUCCESS_PANELS,
+    x: str = "timesteps",
 ) -> Path | None:
     """
-    Success rate and final-step success against env steps: per line, the mean over its runs.
+    Panels of CSV columns against env steps (or epochs): per line, the mean over its runs.
 
-    :param curves: label -> the runs (each a CSV's columns) of one line.
+    :param curves: label -> the runs (each a CSV's columns) of one line; a run that stopped solved is
+        shorter, and counts where it has epochs.
     :param bands: Also shade the 95 % bootstrap band over runs.
+    :param x: ``timesteps`` (env steps at each epoch's end, as in the CSV) or ``epoch``.
     :return: ``path``, or None when there is nothing to draw.
     """
     import matplotlib
@@ -648,22 +676,27 @@ def plot_curves(
 
     if not curves:
         return None
-    panels = (("success_rate", "success rate (validation transitions)"), ("final_success_rate", "final-step success"))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6) if len(curves) <= 6 else (12, 4.2))
-    for ax, (key, panel) in zip(axes, panels, strict=True):
-        for index, (label, runs) in enumerate(curves.items()):
-            values = np.stack([run[key] for run in runs])
-            x = runs[0]["timesteps"]  # env steps at each epoch's end, as in the CSV
+    width = max(10, 4.2 * len(panels)) if len(curves) <= 6 else max(12, 4.6 * len(panels))
+    fig, axes = plt.subplots(1, len(panels), figsize=(width, 3.6 if len(curves) <= 6 else 4.2), squeeze=False)
+    for ax, (key, panel) in zip(axes[0], panels, strict=True):
+        for index, (name, runs) in enumerate(curves.items()):
+            longest = max(runs, key=lambda run: len(run["epoch"]))
+            values = np.stack([run[key] for run in runner.padded(runs)])
             style = "-" if index < 10 else "--"  # matplotlib's cycle has 10 colours
-            (line,) = ax.plot(x, values.mean(axis=0), style, label=f"{label} ({compare.seeds_label(len(runs))})")
+            with warnings.catch_warnings():  # an epoch no run has (the losses before the first update)
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean = np.nanmean(values, axis=0)
+            (line,) = ax.plot(longest[x], mean, style, label=f"{name} ({runner.seeds_label(len(runs))})")
             if bands and len(runs) > 1:
-                band = np.array([bootstrap_interval([values[:, i]], _mean, n_resamples=2000) for i in range(values.shape[1])])
-                ax.fill_between(x, band[:, 0], band[:, 1], color=line.get_color(), alpha=0.2)
+                columns = [column[~np.isnan(column)] for column in values.T]
+                band = np.array([bootstrap_interval([c], _mean, n_resamples=2000) for c in columns])
+                ax.fill_between(longest[x], band[:, 0], band[:, 1], color=line.get_color(), alpha=0.2)
         ax.set_title(panel)
-        ax.set_xlabel(f"env steps (an epoch is {study.episodes_per_epoch} episodes)")
-        ax.set_ylim(-0.02, 1.02)
+        ax.set_xlabel(f"env steps (an epoch is {study.episodes_per_epoch} episodes)" if x == "timesteps" else "epoch")
+        if "success" in key:
+            ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8 if len(curves) <= 6 else 7)
+    axes[0][0].legend(fontsize=8 if len(curves) <= 6 else 7)
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -673,8 +706,8 @@ def plot_curves(
 
 def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> Path | None:
     """A group's variants: mean and 95 % bootstrap band over seeds."""
-    finished, _ = read_results(study.group_results(group), epochs, study.group_variants(group))
-    curves = {LABELS.get(v, v): [finished[v][seed] for seed in sorted(finished[v])] for v in _order(list(finished))}
+    finished, _ = read_results(study.group_results(group), epochs, study.group_variants(group), study.stop_when_solved)
+    curves = {label(v): [finished[v][seed] for seed in sorted(finished[v])] for v in ordered_variants(list(finished))}
     return plot_curves(study, curves, f"{study.name}, {group}: mean over seeds, 95 % bootstrap band", out / f"{group}.png")
 
 
@@ -901,8 +934,8 @@ def status(study: Study, storage: str, runs: Path | None = None) -> str:
             name = f"complete (its CSV is {where}, {cell.epochs} epochs)"
         complete += name.startswith("complete")
         if runs is not None and not name.startswith("complete"):
-            found = compare.find_epochs(compare.run_dir(runs / study.name / cell.group, cell.variant, cell.seed))
-            done = len(compare.read_epochs(found).get("epoch", [])) if found is not None else 0
+            found = runner.find_epochs(runner.run_dir(study.group_runs(runs, cell.group), cell.variant, cell.seed))
+            done = len(runner.read_epochs(found).get("epoch", [])) if found is not None else 0
             if done:  # checkpointed epochs: a stopped run continues from here
                 name += f", {done} of {cell.epochs} epochs"
         lines.append(f"{cell.key}: {name}")
@@ -912,11 +945,6 @@ def status(study: Study, storage: str, runs: Path | None = None) -> str:
 
 def check_tasks(study: Study) -> None:
     """Make and reset every task of the study once, so that a task this venv cannot run fails here, not per run."""
-    import gymnasium as gym
-    import mujoco
-
-    import conther_envs  # noqa: F401  (registers the UR3 tasks)
-
     for task, env_kwargs in sorted({(cell.task, cell.env_kwargs) for cell in study.cells()}, key=repr):
         try:
             env = gym.make(task, **dict(env_kwargs))

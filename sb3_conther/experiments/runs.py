@@ -1,0 +1,218 @@
+"""
+One run of an experiment: the variants, the run folder, rl_zoo3's ``train`` in a child process, its epochs.
+
+Every run, a study's or a comparison's, is ``python -m sb3_conther train`` (rl_zoo3 with the plugin)
+with ``<hyperparams>/<variant>.yml``, the paper's epoch protocol (``EpochEvalCallback`` checkpointing
+into ``<folder>/checkpoints``) and one torch thread, in ``<group folder>/<variant>/seed_<s>``. A run
+that finished is kept; a partial one continues from its last epoch checkpoint in a new rl_zoo3 run
+folder, with the epochs an uninterrupted run gives.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import conther_envs  # noqa: F401  (registers the UR3 tasks)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A ``hyperparams/<key>.yml`` file: its label in tables and figures, and the algorithm it trains under."""
+
+    label: str
+    algo: str = "conther"
+
+
+#: Every variant with a YAML file, the paper's five first (in its order), then the baselines and other algorithms.
+VARIANTS = {
+    "conther_v1": Variant("CONTHER-v1"),
+    "conther_v0": Variant("CONTHER-v0"),
+    "td3_context": Variant("TD3+Context"),
+    "td3_her": Variant("TD3+HER"),
+    "td3": Variant("TD3"),
+    "sb3_td3_her": Variant("SB3 TD3+HER (MultiInputPolicy)", "td3"),
+    "tqc_context": Variant("TQC + context (K=6)", "tqc"),
+    "sb3_tqc_her": Variant("TQC+HER (MultiInputPolicy)", "tqc"),
+    "sac_context": Variant("SAC + context (K=6)", "sac"),
+}
+PAPER_VARIANTS = ("conther_v1", "conther_v0", "td3_context", "td3_her", "td3")
+#: The paper's protocol (section IV-B/C): epochs per task, of 50 episodes each.
+PAPER_EPOCHS = {"UR3Reach-v0": 25, "UR3Sinusoid-v0": 20, "UR3Circle-v0": 20, "UR3Spiral-v0": 20}
+#: rl_zoo3's CLI with sb3_conther registered, from any folder (``python -m sb3_conther``, as zoo_plugin.py).
+ZOO_LAUNCHER = ("-m", "sb3_conther")
+
+
+def label(variant: str) -> str:
+    return VARIANTS[variant].label if variant in VARIANTS else variant
+
+
+def seeds_label(n: int) -> str:
+    """ "1 seed", "3 seeds": the count in a legend."""
+    return f"{n} seed{'' if n == 1 else 's'}"
+
+
+def run_dir(group_folder: Path, variant: str, seed: int) -> Path:
+    """A run's folder: ``<group folder>/<variant>/seed_<s>`` (a study's group folder is ``<runs>/<study>/<group>``)."""
+    return group_folder / variant / f"seed_{seed}"
+
+
+def find_epochs(folder: Path) -> Path | None:
+    """The newest rl_zoo3 run's ``epochs.csv`` in a run folder (a resumed run has one per start)."""
+    found = sorted(folder.glob("*/*/epochs.csv"))
+    return found[-1] if found else None
+
+
+def read_epochs(path: Path) -> dict[str, np.ndarray]:
+    """An ``epochs.csv`` as one array per column (empty for a file with no epoch yet)."""
+    with open(path, newline="") as file:
+        rows = list(csv.DictReader(file))
+    if not rows:
+        return {}
+    return {key: np.array([float(row[key]) for row in rows]) for key in rows[0]}
+
+
+def complete(values: dict[str, np.ndarray], epochs: int, stop_when_solved: int | None = None) -> bool:
+    """Whether a run's epochs are all there, or it stopped solved (final-step success 1.0 for the last N epochs)."""
+    if len(values.get("epoch", [])) >= epochs:
+        return True
+    final = values.get("final_success_rate", np.array([]))
+    return stop_when_solved is not None and len(final) >= stop_when_solved and bool(np.all(final[-stop_when_solved:] == 1.0))
+
+
+def finished(folder: Path, epochs: int, stop_when_solved: int | None = None) -> bool:
+    """Whether the run in ``folder`` has its model and is :func:`complete`."""
+    path = find_epochs(folder)
+    return path is not None and bool(list(path.parent.glob("*.zip"))) and complete(read_epochs(path), epochs, stop_when_solved)
+
+
+def episode_steps(env_id: str) -> int:
+    spec = gym.spec(env_id)
+    if spec.max_episode_steps is None:
+        raise ValueError(f"{env_id} has no max_episode_steps; the epoch protocol needs fixed-length episodes.")
+    return int(spec.max_episode_steps)
+
+
+@dataclass(frozen=True)
+class Run:
+    """What one training process needs: the run, the protocol, and how it is shown."""
+
+    task: str
+    variant: str
+    seed: int
+    algo: str
+    epochs: int
+    hyperparams: Path
+    episodes_per_epoch: int = 50
+    eval_episodes: int = 10
+    env_kwargs: tuple[tuple[str, object], ...] = ()
+    #: rl_zoo3 ``--hyperparams`` entries, ``key:value``.
+    overrides: tuple[str, ...] = ()
+    stop_when_solved: int | None = None
+    threads: int = 1
+    #: In the foreground, with rl_zoo3's progress bar, instead of into ``train.log``.
+    progress: bool = False
+
+    def zoo_command(self, folder: Path) -> list[str]:
+        callback = (
+            f"[{{'sb3_conther.EpochEvalCallback': dict(episodes_per_epoch={self.episodes_per_epoch}, "
+            f"n_eval_episodes={self.eval_episodes}, checkpoint_dir={str(folder / 'checkpoints')!r}, "
+            f"stop_when_solved={self.stop_when_solved})}}]"
+        )
+        n_timesteps = self.epochs * self.episodes_per_epoch * episode_steps(self.task)
+        command = [sys.executable, *ZOO_LAUNCHER, "train", "--algo", self.algo, "--env", self.task]
+        command += ["-conf", str(self.hyperparams / f"{self.variant}.yml"), "-f", str(folder), "--seed", str(self.seed)]
+        command += ["-n", str(n_timesteps), "--num-threads", str(self.threads), "--eval-freq", "-1"]
+        # --verbose 0: the epoch lines of EpochEvalCallback (and the progress bar) instead of SB3's log tables
+        command += ["--verbose", "0", "--hyperparams", f"callback:{callback}", *self.overrides]
+        command += ["--env-kwargs", *self.env_kwargs_args()] if self.env_kwargs else []
+        return command + (["--progress"] if self.progress else [])
+
+    def env_kwargs_args(self) -> list[str]:
+        return [f"{key}:{value!r}" for key, value in self.env_kwargs]
+
+    def train(self, folder: Path, should_stop: Callable[[], str | None] | None = None) -> str:
+        """
+        Train (or continue, or keep) the run in ``folder``; say which.
+
+        :param should_stop: Polled twice a second while the run trains: a reason (a string) stops the
+            training process and raises ``RunStopped`` (a study worker that lost its claim).
+        """
+        name = f"{self.variant} seed {self.seed}"
+        if finished(folder, self.epochs, self.stop_when_solved):
+            return f"{name}: done before, kept"
+        folder.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads)}
+        # The run exits when this process dies (zoo.exit_with_parent): a killed comparison or study
+        # worker leaves no run training on its own, so whoever resumes it is the only one writing.
+        env["SB3_CONTHER_PARENT_PID"] = str(os.getpid())
+        if self.progress:
+            returncode = _wait(subprocess.Popen(self.zoo_command(folder), env=env), should_stop)
+        else:
+            with open(folder / "train.log", "a") as log:
+                process = subprocess.Popen(self.zoo_command(folder), env=env, stdout=log, stderr=subprocess.STDOUT)
+                returncode = _wait(process, should_stop)
+        if returncode != 0:
+            raise RuntimeError(f"{name} failed (exit {returncode}); see {folder / 'train.log'}")
+        return f"{name}: trained"
+
+    def record_video(self, folder: Path, steps: int, videos: Path) -> Path:
+        """Film ``steps`` steps of the final policy into ``videos`` (rl_zoo3's record_video, deterministic, offscreen)."""
+        command = [sys.executable, *ZOO_LAUNCHER, "record_video", "--algo", self.algo, "--env", self.task, "-f", str(folder)]
+        # --no-render: the recorder renders each frame itself; rl_zoo3's extra render() would double the cost.
+        command += ["-n", str(steps), "--seed", str(self.seed), "-o", str(videos), "--no-render"]
+        command += ["--env-kwargs", *self.env_kwargs_args()] if self.env_kwargs else []
+        # MuJoCo needs an offscreen OpenGL without a display (EGL by default; MUJOCO_GL=osmesa also works).
+        env = {**os.environ, "OMP_NUM_THREADS": str(self.threads)}
+        if not (env.get("DISPLAY") or env.get("WAYLAND_DISPLAY")):
+            env.setdefault("MUJOCO_GL", "egl")
+        result = subprocess.run(command, env=env, capture_output=True, text=True)
+        if result.returncode != 0:
+            raise RuntimeError(
+                f"record_video for {self.variant} seed {self.seed} failed (exit {result.returncode}):\n"
+                f"{result.stderr[-2000:]}\nWithout a display MuJoCo renders through EGL; try MUJOCO_GL=osmesa, "
+                "or leave out --video."
+            )
+        found = sorted(videos.glob("*.mp4"), key=lambda p: p.stat().st_mtime)
+        if not found:
+            raise RuntimeError(f"record_video for {self.variant} seed {self.seed} wrote no .mp4 under {videos}.")
+        return found[-1]
+
+
+class RunStopped(RuntimeError):
+    """A training process stopped from outside (``Run.train``'s ``should_stop``): the run was given up, not failed."""
+
+
+def _wait(process: subprocess.Popen, should_stop: Callable[[], str | None] | None) -> int:
+    """Wait for ``process``; stop it (SIGTERM, then SIGKILL after 5 s) as soon as ``should_stop`` gives a reason."""
+    while should_stop is not None:
+        try:
+            return process.wait(timeout=0.5)
+        except subprocess.TimeoutExpired:
+            reason = should_stop()
+            if reason is not None:
+                process.terminate()
+                try:
+                    process.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+                    process.wait()
+                raise RunStopped(reason) from None
+    return process.wait()
+
+
+def padded(runs: Sequence[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:
+    """Runs of different lengths (one stopped solved) padded with NaN to the longest, epochs numbered 1..n."""
+    length = max(len(run["epoch"]) for run in runs)
+    out = [{k: np.pad(v, (0, length - len(v)), constant_values=np.nan) for k, v in run.items()} for run in runs]
+    for run in out:
+        run["epoch"] = np.arange(1, length + 1, dtype=float)
+    return out
