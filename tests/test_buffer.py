@@ -539,3 +539,27 @@ def test_a_dict_buffer_on_windows_is_warned_about_with_its_memory_and_the_fix() 
         with warnings.catch_warnings():
             warnings.simplefilter("error")
             check_replay_buffer(quiet)
+
+
+@pytest.mark.parametrize("strategy", ["next", "final"])
+def test_a_buffer_pickled_with_the_strategy_in_the_parents_attribute_samples_as_before(strategy: str) -> None:
+    """0.3.0 kept the GoalStrategy in HerReplayBuffer's goal_selection_strategy; that pickle loads and samples the same."""
+    model, env = fill(3, 2, goal_selection_strategy=strategy, n_sampled_goal=3)
+    buffer = model.replay_buffer
+    assert buffer.goal_strategy is GoalStrategy.parse(strategy)
+    # SB3's own enum in its own attribute: ``final`` is SB3's, ``next`` is not and never reaches SB3's sampling.
+    upstream = {"next": GoalSelectionStrategy.FUTURE, "final": GoalSelectionStrategy.FINAL}[strategy]
+    assert buffer.goal_selection_strategy is upstream
+    state = buffer.__getstate__()
+    state["goal_selection_strategy"] = state.pop("goal_strategy")  # the 0.3.0 layout
+    old = pickle.loads(pickle.dumps(state))
+    loaded = ContextHerReplayBuffer.__new__(ContextHerReplayBuffer)
+    loaded.__setstate__(old)
+    loaded.set_env(env)
+    assert loaded.goal_strategy is buffer.goal_strategy and loaded.goal_selection_strategy is buffer.goal_selection_strategy
+    expected, got = sample(buffer, 64, seed=3), sample(loaded, 64, seed=3)
+    for key in ("rewards", "dones", "actions"):
+        np.testing.assert_array_equal(got[key], expected[key])
+    for part in ("obs", "next_obs"):
+        for key in expected[part]:
+            np.testing.assert_array_equal(got[part][key], expected[part][key])
