@@ -290,3 +290,29 @@ def test_conf_names_a_shipped_file_unless_one_is_here(tmp_path: Path, monkeypatc
     assert packaged_config("my_module", "td3") == "my_module"  # a Python module name, as rl_zoo3 takes it
     with pytest.raises(SystemExit, match=r"-conf conther_v9.yml: no such file here.*'conther_v1'"):
         packaged_config("conther_v9.yml", "conther")
+
+
+def test_compare_hands_env_kwargs_to_rl_zoo3_as_written_and_refuses_bad_items(tmp_path: Path, capsys) -> None:
+    import argparse
+
+    from sb3_conther.data import HYPERPARAMS as SHIPPED
+    from sb3_conther.experiments import compare
+
+    with pytest.raises(SystemExit):
+        compare.main(["--env-kwargs", "oops", "--out", str(tmp_path), "--no-train"])
+    assert "--env-kwargs takes KEY:VALUE items" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        compare.main(["--variants", "conther_v1", "--hyperparams", str(tmp_path), "--out", str(tmp_path), "--no-train"])
+    assert "no hyperparams/conther_v1.yml" in capsys.readouterr().err
+    given = ["max_joint_acceleration:None", "distance_threshold:0.05", "goal_range:dict(x=1)"]
+    args = argparse.Namespace(
+        env="UR3Reach-v0", variants=["conther_v1"], seeds=[0], epochs=2, env_kwargs=given, algo="conther", buffer_size=500,
+        out=tmp_path / "cmp", episodes_per_epoch=2, eval_episodes=1, hyperparams=SHIPPED, stop_when_solved=None,
+    )  # fmt: skip
+    study = compare.comparison(args, tmp_path / "results")
+    (cell,) = study.cells()
+    assert study.name == "cmp" and cell.key == "UR3Reach-v0/conther_v1/seed_0" and cell.epochs == 2
+    command = study.run(cell).zoo_command(tmp_path / "run")
+    kwargs = command[command.index("--env-kwargs") + 1 :]
+    assert sorted(kwargs) == sorted(given)  # literals and expressions alike, as rl_zoo3 evaluates them
+    assert "buffer_size:500" in command

@@ -517,7 +517,7 @@ def check_replay_buffer(model: Any) -> None:
     if isinstance(buffer, DictReplayBuffer) and not isinstance(buffer, ContextHerReplayBuffer):
         rows = buffer.buffer_size * buffer.n_envs
         whole, steps = (_stored_bytes(s, rows) / 1e9 for s in (space, ContextHerReplayBuffer._step_space(space)))
-        warnings.warn(  # stacklevel 1: one warning per buffer, however many callers check it
+        warnings.warn(  # stacklevel 1: shown once per process for the same buffer, however many callers check it
             f"{type(buffer).__name__} stores every context window whole ({_goal_shapes(space)}): {whole:.1f} GB of "
             f"observations for {rows:,} steps, against {steps:.1f} GB in sb3_conther.ContextHerReplayBuffer, which "
             "stores one step and rebuilds the windows; it also relabels nothing. Pass "

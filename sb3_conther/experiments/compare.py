@@ -19,6 +19,7 @@ loss, critic loss, mean reward and success rate per epoch, mean and 95 % band ov
 from __future__ import annotations
 
 import argparse
+import ast
 import os
 import time
 from collections.abc import Sequence
@@ -36,6 +37,9 @@ from sb3_conther.experiments.runs import PAPER_VARIANTS, VARIANTS, label
 def comparison(args: argparse.Namespace, results: Path) -> studies.Study:
     """The comparison's one-group study (the group is the task) with its results in ``results``."""
     overrides = [f"buffer_size:{args.buffer_size}"] if args.buffer_size else []
+    bad = [item for item in args.env_kwargs or [] if ":" not in item]
+    if bad:
+        raise ValueError(f"--env-kwargs takes KEY:VALUE items, as rl_zoo3's, e.g. max_joint_acceleration:None; got {bad}")
     env_kwargs = dict(item.split(":", 1) for item in args.env_kwargs or [])
     group = dict(name=args.env, task=args.env, variants=list(args.variants), seeds=list(args.seeds))
     group.update(epochs=args.epochs, env_kwargs={key: _literal(value) for key, value in env_kwargs.items()})
@@ -53,14 +57,19 @@ def comparison(args: argparse.Namespace, results: Path) -> studies.Study:
     )
 
 
-def _literal(value: str) -> object:
-    """An ``--env-kwargs`` value as rl_zoo3 reads it (a Python literal, else the string)."""
-    import ast
+class _Expression(str):
+    """An ``--env-kwargs`` value that is no Python literal (``dict(x=1)``): given to rl_zoo3 as written, to evaluate."""
 
+    def __repr__(self) -> str:
+        return str(self)
+
+
+def _literal(value: str) -> object:
+    """An ``--env-kwargs`` value: a Python literal, else the expression as written."""
     try:
         return ast.literal_eval(value)
     except (ValueError, SyntaxError):
-        return value
+        return _Expression(value)
 
 
 def write_report(study: studies.Study, out: Path, last: int) -> tuple[Path, Path | None, str]:
@@ -69,7 +78,7 @@ def write_report(study: studies.Study, out: Path, last: int) -> tuple[Path, Path
     table, _ = studies.group_table(study, cell.group, cell.task, cell.epochs, last)
     path = out / f"{cell.task}_summary.md"
     path.write_text(table + "\n")
-    finished, _ = studies.read_results(study.group_results(cell.group), cell.epochs, None, study.stop_when_solved)
+    finished, _ = study.group_runs_of(cell.group)
     curves = {label(v): [finished[v][s] for s in sorted(finished[v])] for v in studies.ordered_variants(list(finished))}
     title = f"{cell.task}: mean over seeds, 95 % bootstrap band"
     figure = out / f"{cell.task}_comparison.png"
@@ -136,12 +145,16 @@ def main(argv: Sequence[str] | None = None) -> None:
     results = args.report or args.export or args.out / "results"
     if args.report is not None and args.epochs is None:
         # The epochs every run has: partial runs are cut to them, so that the table compares like with like.
-        lengths = [len(runner.read_epochs(p).get("epoch", [])) for p in (results / args.env).glob("*/seed_*.csv")]
+        found = [results / args.env / v / f"seed_{s}.csv" for v in args.variants for s in args.seeds]
+        lengths = [len(runner.read_epochs(path).get("epoch", [])) for path in found if path.is_file()]
         args.epochs = min(lengths, default=0) or None
-    study = comparison(args, results)
-    cells = study.cells()
+    try:
+        study = comparison(args, results)
+        cells = study.cells()
+    except ValueError as error:
+        parser.error(str(error))
     if args.report is not None:
-        if not studies.read_results(results / args.env, cells[0].epochs, args.variants, args.stop_when_solved)[0]:
+        if not study.group_runs_of(args.env)[0]:
             parser.error(f"no results under {results / args.env} for variants {args.variants} and seeds {args.seeds}")
         path, figure, table = write_report(study, args.report, args.last)
         print(f"{table}\n\nfigure: {figure}\ntable:  {path}")
@@ -170,7 +183,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"no finished runs under {args.out} yet")
         return
     print("\n" + table)
-    finished, _ = studies.read_results(results / args.env, cells[0].epochs, None, args.stop_when_solved)
+    finished, _ = study.group_runs_of(args.env)
     for variant in studies.ordered_variants(list(finished)):
         per_epoch = np.nanmean(np.stack([r["success_rate"] for r in runner.padded(list(finished[variant].values()))]), axis=0)
         print(f"{label(variant)} success rate per epoch: {' '.join(f'{v:.2f}' for v in per_epoch)}")

@@ -34,6 +34,7 @@ file, so that the published tables are the recomputed ones.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -50,6 +51,7 @@ from typing import Any
 import gymnasium as gym
 import mujoco
 import numpy as np
+import torch as th
 import yaml
 from sqlalchemy.exc import OperationalError
 
@@ -217,6 +219,17 @@ class Study:
         """The variants a group declares, in its order."""
         return list(dict.fromkeys(cell.variant for cell in self.cells() if cell.group == group))
 
+    def group_runs_of(self, group: str, epochs: int | None = None, variants: Sequence[str] | None = None) -> Any:
+        """:func:`read_results` of the group's declared variants (or ``variants``) and seeds, under the study's rules."""
+        declared = [cell for cell in self.cells() if cell.group == group]
+        return read_results(
+            self.group_results(group),
+            epochs or declared[0].epochs,
+            variants or self.group_variants(group),
+            self.stop_when_solved,
+            sorted({cell.seed for cell in declared}),
+        )
+
     def cells(self) -> list[Cell]:
         ranked: list[tuple[int, Cell]] = []
         for index, group in enumerate(self.groups):
@@ -326,8 +339,6 @@ def enqueue(study: Study, queue: RunQueue, only: Sequence[str] | None = None) ->
 
 def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
     """This machine's float32 matmul throughput now (GFLOP/s), measured the way benchmarks/update.py does."""
-    import torch as th
-
     a, b = th.randn(size, size), th.randn(size, size)
     a @ b
     start = time.perf_counter()
@@ -525,10 +536,14 @@ def run_metrics(values: dict[str, np.ndarray], last: int = 5, threshold: float =
 
 
 def read_results(
-    folder: Path, epochs: int, variants: Sequence[str] | None = None, stop_when_solved: int | None = None
+    folder: Path,
+    epochs: int,
+    variants: Sequence[str] | None = None,
+    stop_when_solved: int | None = None,
+    seeds: Sequence[int] | None = None,
 ) -> tuple[dict[str, dict[int, dict[str, np.ndarray]]], list[str]]:
     """
-    Finished runs per variant and seed from ``<folder>/<variant>/seed_<s>.csv`` (of ``variants``), and the partial ones.
+    Finished runs per variant and seed from ``<folder>/<variant>/seed_<s>.csv`` (of ``variants`` and ``seeds``), and the rest.
 
     A run is finished with all its epochs (cut to ``epochs``), or stopped solved under ``stop_when_solved``.
     """
@@ -537,7 +552,7 @@ def read_results(
     for path in sorted(folder.glob("*/seed_*.csv")):
         values = runner.read_epochs(path)
         variant, seed = path.parent.name, int(path.stem.removeprefix("seed_"))
-        if variants is not None and variant not in variants:
+        if (variants is not None and variant not in variants) or (seeds is not None and seed not in seeds):
             continue
         if values and runner.complete(values, epochs, stop_when_solved):
             finished.setdefault(variant, {})[seed] = {key: value[:epochs] for key, value in values.items()}
@@ -562,7 +577,7 @@ def ordered_variants(variants: Sequence[str]) -> list[str]:
 
 def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5) -> tuple[str, dict[str, Any]]:
     """The Markdown table of one group, from its CSVs alone, and the numbers behind it."""
-    finished, partial = read_results(study.group_results(group), epochs, study.group_variants(group), study.stop_when_solved)
+    finished, partial = study.group_runs_of(group, epochs)
     name = f"**{task}**" if group == task else f"**{group}** ({task})"
     lines = [
         f"{name}: {epochs} epochs of {study.episodes_per_epoch} episodes, "
@@ -706,7 +721,7 @@ def plot_curves(
 
 def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> Path | None:
     """A group's variants: mean and 95 % bootstrap band over seeds."""
-    finished, _ = read_results(study.group_results(group), epochs, study.group_variants(group), study.stop_when_solved)
+    finished, _ = study.group_runs_of(group, epochs)
     curves = {label(v): [finished[v][seed] for seed in sorted(finished[v])] for v in ordered_variants(list(finished))}
     return plot_curves(study, curves, f"{study.name}, {group}: mean over seeds, 95 % bootstrap band", out / f"{group}.png")
 
@@ -717,7 +732,7 @@ def _cell_runs(study: Study, last: int) -> dict[str, tuple[dict[str, str], dict[
     for group in study.groups:
         name = str(group.get("name", group["task"]))
         (variant,) = study.group_variants(name)
-        runs = read_results(study.group_results(name), study.group_epochs(name), [variant])[0].get(variant, {})
+        runs = study.group_runs_of(name)[0].get(variant, {})
         metrics = [run_metrics(runs[seed], last) for seed in sorted(runs)]
         arrays = {key: np.array([m[key] for m in metrics]) for key in ("success", "final")}
         cells[name] = ({k: str(v) for k, v in group["levels"].items()}, arrays, sorted(runs))
@@ -726,8 +741,6 @@ def _cell_runs(study: Study, last: int) -> dict[str, tuple[dict[str, str], dict[
 
 def _design(study: Study, cells: dict[str, Any]) -> list[str] | None:
     """The groups of the full 2^k design in the order of its corners (first factor slowest), or None if one is missing."""
-    import itertools
-
     by_levels = {tuple(levels[f] for f in study.factors): name for name, (levels, _, _) in cells.items()}
     corners = list(itertools.product(*study.factors.values()))
     if not all(corner in by_levels for corner in corners):
@@ -807,7 +820,7 @@ def factorial_report(study: Study, last: int = 5) -> str:
 def _success_over_seeds(study: Study, item: str, last: int) -> np.ndarray:
     """The paper's metric of every finished seed of a contrast item's runs."""
     group, variant = study.contrast_runs(item)
-    runs = read_results(study.group_results(group), study.group_epochs(group), [variant])[0].get(variant, {})
+    runs = study.group_runs_of(group, variants=[variant])[0].get(variant, {})
     return np.array([run_metrics(runs[seed], last)["success"] for seed in sorted(runs)])
 
 
@@ -831,7 +844,7 @@ def plot_cells(study: Study, out: Path) -> Path | None:
     for group in study.groups:
         name = str(group.get("name", group["task"]))
         (variant,) = study.group_variants(name)
-        runs = read_results(study.group_results(name), study.group_epochs(name), [variant])[0].get(variant, {})
+        runs = study.group_runs_of(name)[0].get(variant, {})
         if runs:
             curves[name] = [runs[seed] for seed in sorted(runs)]
     return plot_curves(study, curves, f"{study.name}: mean over seeds", out / "cells.png", bands=False)

@@ -85,7 +85,7 @@ def _source_has(obj: Any, text: str, patch: str) -> None:
         raise AssertionError(
             f"rl_zoo3 {rl_zoo3.__version__}: {obj.__module__}.{obj.__qualname__} no longer contains {text!r}, which "
             f"sb3_conther's patch {patch!r} stands in for (written against rl_zoo3 2.9.2); update "
-            "sb3_conther/zoo_patches.py for the new code."
+            "sb3_conther/zoo/patches.py for the new code."
         )
 
 
@@ -93,7 +93,7 @@ def _attribute(module: Any, name: str, patch: str) -> Any:
     if not hasattr(module, name):
         raise AssertionError(
             f"{module.__name__}.{name} is gone, and sb3_conther's patch {patch!r} writes there (rl_zoo3 2.9.2 had "
-            "it); update sb3_conther/zoo_patches.py for the new rl_zoo3."
+            "it); update sb3_conther/zoo/patches.py for the new rl_zoo3."
         )
     return getattr(module, name)
 
