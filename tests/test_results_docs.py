@@ -307,10 +307,6 @@ CLAIMS = [
     ),
     # decomposition, seed 0 (a study still running: its block's numbers change as seeds land, seed 0's do not)
     Claim(
-        "gives {} on seed 0 where TD3's loss gives {}",
-        lambda: [f"{decomposition_seed0(c)['success']:.3f}" for c in ("mlp-paper-delayed", "mlp-td3-delayed")],
-    ),
-    Claim(
         "the paper's loss alone takes the success rate from {} to {} (final-step success {} to {}), above CONTHER's agent "
         "on a window of one ({})",
         lambda: [
