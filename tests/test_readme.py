@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from sb3_conther import study
+from sb3_conther.experiments import report as reports
 
 ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()
@@ -29,10 +30,10 @@ def test_the_quick_start_runs_as_written(tmp_path: Path) -> None:
 
 def test_the_results_table_is_the_one_the_committed_csvs_give() -> None:
     loaded = study.Study.load(ROOT / "studies" / "reach.yml")
-    begin, end = study.README_BEGIN.format(name="reach"), study.README_END.format(name="reach")
+    begin, end = reports.README_BEGIN.format(name="reach"), reports.README_END.format(name="reach")
     assert begin in README and end in README, "the README lost its results table's markers"
     published = README.split(begin, 1)[1].split(end, 1)[0].strip()
-    assert published == study.readme_table(loaded), (
+    assert published == reports.readme_table(loaded), (
         "run `python -m sb3_conther.study report studies/reach.yml --readme README.md`"
     )
 

@@ -40,6 +40,7 @@ from unittest import mock
 import numpy as np
 
 from sb3_conther import study
+from sb3_conther.experiments import report as reports
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs" / "results.md"
@@ -75,9 +76,9 @@ def regenerated(name: str) -> str:
         copy = Path(tmp) / "results"
         if loaded.results.is_dir():
             shutil.copytree(loaded.results, copy, ignore=shutil.ignore_patterns("*.png", "summary.md"))
-        with mock.patch.object(study, "plot_curves", no_drawing):
-            text = study.report(dataclasses.replace(loaded, results=copy))
-    return study.docs_block(loaded, text, DOCS)
+        with mock.patch.object(reports, "plot_curves", no_drawing):
+            text = reports.report(dataclasses.replace(loaded, results=copy))
+    return reports.docs_block(loaded, text, DOCS)
 
 
 def restore(name: str) -> str:
@@ -93,7 +94,7 @@ def block_problems(text: str) -> list[str]:
     for name in sorted(set(re.findall(r"<!-- study (\S+): begin", text)) - set(STUDIES)):
         problems.append(f"docs/results.md has a block for study {name}, which no studies/*.yml declares: remove it")
     for name in STUDIES:
-        begin, end = study.DOCS_BEGIN.format(name=name), study.DOCS_END.format(name=name)
+        begin, end = reports.DOCS_BEGIN.format(name=name), reports.DOCS_END.format(name=name)
         if begin not in text:
             # A study with no CSVs of its own yet may be absent: today ablations, circle_long and regimes
             # (regimes' default group reuses reach's runs, its own have not started).
@@ -143,7 +144,7 @@ def generated_figures(name: str) -> frozenset[str]:
 @functools.cache
 def runs(name: str, group: str, variant: str) -> dict[int, dict[str, np.ndarray]]:
     loaded = load(name)
-    finished, _ = study.read_results(loaded.group_results(group), loaded.group_epochs(group), [variant])
+    finished, _ = reports.read_results(loaded.group_results(group), loaded.group_epochs(group), [variant])
     return finished.get(variant, {})
 
 
@@ -151,7 +152,7 @@ def success(name: str, group: str, variant: str, seed: int | None = None) -> flo
     """A run's paper's metric, or with no seed the mean over its finished seeds."""
     found = runs(name, group, variant)
     seeds = sorted(found) if seed is None else [seed]
-    return float(np.mean([study.run_metrics(found[s])["success"] for s in seeds]))
+    return float(np.mean([reports.run_metrics(found[s])["success"] for s in seeds]))
 
 
 def window(name: str, group: str, variant: str, first: int, last: int) -> float:
@@ -183,14 +184,14 @@ def per_seed(name: str, group: str, ours: str, other: str) -> list[str]:
     return [f"{x:.3f}" for x in a] + [f"{x:.3f}" for x in b] + [pp(x - y) for x, y in zip(a, b, strict=True)]
 
 
-STUDY_PY = "sb3_conther/experiments/study.py"
+STUDY_PY = "sb3_conther/experiments/report.py"
 
 
 def decomposition_seed0(cell: str, seed: int = 0) -> dict[str, float]:
     """A seed (0 unless given) of a decomposition cell (its CSV, or reach's for a reused corner): metrics, last actor loss."""
     (variant,) = load("decomposition").group_variants(cell)
     run = runs("decomposition", cell, variant)[seed]
-    return {**study.run_metrics(run), "actor_loss": float(run["actor_loss"][-1])}
+    return {**reports.run_metrics(run), "actor_loss": float(run["actor_loss"][-1])}
 
 
 def decomposition_seed0_effects() -> dict[str, float]:
@@ -255,7 +256,7 @@ def gain_without_sign(name: str, group: str, ours: str, other: str) -> str:
 
     a = np.array([success(name, group, ours, seed) for seed in sorted(runs(name, group, ours))])
     b = np.array([success(name, group, other, seed) for seed in sorted(runs(name, group, other))])
-    return study._fmt(float(diff(a, b)), *study.bootstrap_interval([a, b], diff), 1)
+    return reports._fmt(float(diff(a, b)), *reports.bootstrap_interval([a, b], diff), 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -612,7 +613,7 @@ def added_problems(changed: str, checker: Callable[[str], list[str]] = results_p
 
 def test_a_deleted_block_fails_and_says_how_to_restore_it() -> None:
     text = DOCS.read_text()
-    begin, end = study.DOCS_BEGIN.format(name="reach"), study.DOCS_END.format(name="reach")
+    begin, end = reports.DOCS_BEGIN.format(name="reach"), reports.DOCS_END.format(name="reach")
     problems = added_problems(text.split(begin)[0] + text.split(end, 1)[1])
     assert len(problems) == 1
     assert "no block for study reach" in problems[0]

@@ -18,6 +18,7 @@ import pytest
 import yaml
 
 from sb3_conther import study
+from sb3_conther.experiments import report as reports
 from sb3_conther.experiments.runs import read_epochs
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -97,7 +98,7 @@ def test_study_file_mistakes_say_what_to_change(tmp_path: Path) -> None:
 
 def test_a_group_with_nothing_finished_gets_no_empty_table(tmp_path: Path) -> None:
     spec = write_study(tmp_path, "s", [{"task": "UR3Reach-v0", "variants": ["conther_v1", "td3_her"], "seeds": [0, 1]}], 2)
-    text, numbers = study.group_table(study.Study.load(spec), "UR3Reach-v0", "UR3Reach-v0", 2)
+    text, numbers = reports.group_table(study.Study.load(spec), "UR3Reach-v0", "UR3Reach-v0", 2)
     assert numbers == {}
     assert "| variant |" not in text and "Gain" not in text
     assert text.endswith(
@@ -117,7 +118,7 @@ def test_a_resumed_runs_wall_time_is_scaled_to_the_whole_run_and_marked(tmp_path
         if epochs is not None:
             info.update(epochs=epochs, epochs_timed=timed)
         (folder / f"{seed}.json").write_text(json.dumps(info))
-    lines = study.compute_table(loaded).splitlines()
+    lines = reports.compute_table(loaded).splitlines()
     assert "| UR3Reach-v0/conther_v1/seed_0 | 25.0 | 35 |" in lines
     assert "| UR3Reach-v0/conther_v1/seed_1 | 25.0 (from 20 of 25 epochs, resumed) | 35 |" in lines  # 20 min x 25/20
     assert "| UR3Reach-v0/conther_v1/seed_2 | 50.0 | 35 |" in lines
@@ -132,8 +133,8 @@ def test_the_papers_headline_numbers_are_quoted_for_point_reaching_only(tmp_path
             target = tmp_path / "results" / task / variant / "seed_0.csv"
             target.parent.mkdir(parents=True)
             target.write_bytes((ROOT / "docs" / "results" / "reach" / "UR3Reach-v0" / variant / "seed_0.csv").read_bytes())
-    reach, numbers = study.group_table(loaded, "UR3Reach-v0", "UR3Reach-v0", 25)
-    circle, _ = study.group_table(loaded, "UR3Circle-v0", "UR3Circle-v0", 25)
+    reach, numbers = reports.group_table(loaded, "UR3Reach-v0", "UR3Reach-v0", 25)
+    circle, _ = reports.group_table(loaded, "UR3Circle-v0", "UR3Circle-v0", 25)
     gain = f"- CONTHER-v1 over TD3+HER: {numbers['gain_over_td3_her_pp']:+.1f} pp"
     assert f"{gain} (paper: +28.21)" in reach.splitlines()
     assert gain in circle.splitlines() and "(paper: +" not in circle
@@ -297,7 +298,7 @@ def test_committed_results_match_the_published_tables() -> None:
     from tests.test_results_docs import block_problems
 
     text = (ROOT / "docs" / "results.md").read_text()
-    assert study.DOCS_BEGIN.format(name="reach") in text, "docs/results.md publishes no reach block"
+    assert reports.DOCS_BEGIN.format(name="reach") in text, "docs/results.md publishes no reach block"
     problems = block_problems(text)
     assert not problems, "\n".join(problems)
 
@@ -414,7 +415,7 @@ def test_a_factorial_study_reports_cells_main_effects_interactions_and_contrasts
         folder = tmp_path / "other" / "UR3Reach-v0" if name == "a0-b0-c0" else tmp_path / "results" / name
         for seed in (0, 1, 2):
             write_run(folder / "td3_her" / f"seed_{seed}.csv", value + 0.01 * seed)
-    text = study.factorial_report(loaded)
+    text = reports.factorial_report(loaded)
     lines = text.splitlines()
     assert "| a0-b0-c0 | a0 | b0 | c0 | 3 (0, 1, 2) | 0.210 [0.200, 0.220] | 0.210 [0.200, 0.220] |" in lines
     assert "| a1-b1-c1 | a1 | b1 | c1 | 3 (0, 1, 2) | 0.810 [0.800, 0.820] | 0.810 [0.800, 0.820] |" in lines
@@ -458,7 +459,7 @@ def test_factorial_study_mistakes_say_what_to_change(tmp_path: Path) -> None:
 def test_the_decomposition_study_declares_the_full_factorial_and_reuses_the_reach_corners() -> None:
     loaded = study.Study.load(ROOT / "studies" / "decomposition.yml")
     cells = {group["name"]: group for group in loaded.groups}
-    assert study._design(loaded, study._cell_runs(loaded, 5)) is not None  # all 8 corners declared
+    assert reports._design(loaded, reports._cell_runs(loaded, 5)) is not None  # all 8 corners declared
     reused = {name: cells[name]["variants"][0] for name in loaded.reused}
     assert reused == {"mlp-td3-delayed": "sb3_td3_her", "transformer-paper-episode": "td3_her", "conther_v1": "conther_v1"}
     for name in loaded.reused:

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from sb3_conther.data import HYPERPARAMS
+from sb3_conther.experiments import report as reports
 from sb3_conther.experiments import runs as runner
 from sb3_conther.experiments import study as studies
 from sb3_conther.experiments.runs import PAPER_VARIANTS, VARIANTS, label
@@ -75,14 +76,14 @@ def _literal(value: str) -> object:
 def write_report(study: studies.Study, out: Path, last: int) -> tuple[Path, Path | None, str]:
     """The study's table of the group into ``<out>/<env>_summary.md`` and the paper's panels into ``<env>_comparison.png``."""
     (cell, *_) = study.cells()
-    table, _ = studies.group_table(study, cell.group, cell.task, cell.epochs, last)
+    table, _ = reports.group_table(study, cell.group, cell.task, cell.epochs, last)
     path = out / f"{cell.task}_summary.md"
     path.write_text(table + "\n")
     finished, _ = study.group_runs_of(cell.group)
-    curves = {label(v): [finished[v][s] for s in sorted(finished[v])] for v in studies.ordered_variants(list(finished))}
+    curves = {label(v): [finished[v][s] for s in sorted(finished[v])] for v in reports.ordered_variants(list(finished))}
     title = f"{cell.task}: mean over seeds, 95 % bootstrap band"
     figure = out / f"{cell.task}_comparison.png"
-    return path, studies.plot_curves(study, curves, title, figure, panels=studies.PAPER_PANELS, x="epoch"), table
+    return path, reports.plot_curves(study, curves, title, figure, panels=reports.PAPER_PANELS, x="epoch"), table
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -184,7 +185,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     print("\n" + table)
     finished, _ = study.group_runs_of(args.env)
-    for variant in studies.ordered_variants(list(finished)):
+    for variant in reports.ordered_variants(list(finished)):
         per_epoch = np.nanmean(np.stack([r["success_rate"] for r in runner.padded(list(finished[variant].values()))]), axis=0)
         print(f"{label(variant)} success rate per epoch: {' '.join(f'{v:.2f}' for v in per_epoch)}")
     print(f"\nwall time of this command: {time.perf_counter() - start:.0f} s")

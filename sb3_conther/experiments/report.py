@@ -1,0 +1,476 @@
+"""
+Study reports, from the committed CSVs alone: per-run metrics, tables with 95 % bootstrap intervals
+over seeds, factorial effects and contrasts, figures, and the blocks they fill in Markdown files.
+
+A run's metric is the paper's (the share of validation transitions that succeed, averaged over the
+last epochs); the intervals are percentile bootstraps over seeds (scipy), resampled within each set
+of runs. Nothing here trains or reads a run folder: the same CSVs give the same report anywhere.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from sb3_conther.experiments import runs as runner
+from sb3_conther.experiments.runs import VARIANTS, label
+
+if TYPE_CHECKING:
+    from sb3_conther.experiments.study import Study
+
+#: Pairs whose difference in the paper's metric each group's table reports when both ran: (ours, baseline).
+PAIRS = (("conther_v1", "td3_her"), ("conther_v1", "sb3_td3_her"), ("tqc_context", "sb3_tqc_her"))
+#: The paper's baselines, against whose mean and best CONTHER-v1's gain is reported (section IV-B).
+PAPER_BASELINES = ("conther_v0", "td3_context", "td3_her", "td3")
+DOCS_BEGIN, DOCS_END = "<!-- study {name}: begin (python -m sb3_conther.study report) -->", "<!-- study {name}: end -->"
+#: The README's results table: ``report studies/<name>.yml --readme README.md`` rewrites what is between.
+README_BEGIN = "<!-- table {name}: begin (python -m sb3_conther.study report studies/{name}.yml --readme README.md) -->"
+README_END = "<!-- table {name}: end -->"
+
+
+def bootstrap_interval(samples: Sequence[np.ndarray], statistic: Any, n_resamples: int = 10_000) -> tuple[float, float]:
+    """
+    The 95 % percentile-bootstrap interval of ``statistic`` over independent samples (seeds resampled
+    with replacement within each sample); NaN with fewer than two seeds in any sample.
+    """
+    from scipy.stats import bootstrap
+
+    if any(len(sample) < 2 for sample in samples):
+        return math.nan, math.nan
+    if all(np.ptp(sample) == 0 for sample in samples):  # every resample gives the same value
+        value = float(statistic(*samples, axis=-1))
+        return value, value
+    result = bootstrap(
+        tuple(np.asarray(sample, dtype=float) for sample in samples),
+        statistic,
+        n_resamples=n_resamples,
+        confidence_level=0.95,
+        method="percentile",
+        vectorized=True,
+        rng=np.random.default_rng(0),
+    )
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)
+
+
+def _mean(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.mean(x, axis=axis)
+
+
+def run_metrics(values: dict[str, np.ndarray], last: int = 5, threshold: float = 0.9) -> dict[str, float]:
+    """
+    Per run: the paper's metric (share of validation transitions that succeed, mean of the last ``last``
+    epochs), final-step success over the same epochs, and the first epoch whose final-step success
+    reaches ``threshold`` (NaN if none did).
+    """
+    reached = np.flatnonzero(values["final_success_rate"] >= threshold)
+    return {
+        "success": float(np.mean(values["success_rate"][-last:])),
+        "final": float(np.mean(values["final_success_rate"][-last:])),
+        "epochs_to": float(values["epoch"][reached[0]]) if reached.size else math.nan,
+    }
+
+
+def read_results(
+    folder: Path,
+    epochs: int,
+    variants: Sequence[str] | None = None,
+    stop_when_solved: int | None = None,
+    seeds: Sequence[int] | None = None,
+) -> tuple[dict[str, dict[int, dict[str, np.ndarray]]], list[str]]:
+    """
+    Finished runs per variant and seed from ``<folder>/<variant>/seed_<s>.csv`` (of ``variants`` and ``seeds``), and the rest.
+
+    A run is finished with all its epochs (cut to ``epochs``), or stopped solved under ``stop_when_solved``.
+    """
+    finished: dict[str, dict[int, dict[str, np.ndarray]]] = {}
+    partial = []
+    for path in sorted(folder.glob("*/seed_*.csv")):
+        values = runner.read_epochs(path)
+        variant, seed = path.parent.name, int(path.stem.removeprefix("seed_"))
+        if (variants is not None and variant not in variants) or (seeds is not None and seed not in seeds):
+            continue
+        if values and runner.complete(values, epochs, stop_when_solved):
+            finished.setdefault(variant, {})[seed] = {key: value[:epochs] for key, value in values.items()}
+        else:
+            partial.append(f"{variant}/seed_{seed} ({len(values.get('epoch', []))} of {epochs} epochs)")
+    return finished, partial
+
+
+def _fmt(mean: float, low: float, high: float, digits: int = 3, sign: bool = False) -> str:
+    if math.isnan(mean):
+        return "n/a"
+    number = f"{mean:+.{digits}f}" if sign else f"{mean:.{digits}f}"
+    if math.isnan(low):
+        return number
+    return f"{number} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def ordered_variants(variants: Sequence[str]) -> list[str]:
+    known = list(VARIANTS)
+    return sorted(variants, key=lambda v: (known.index(v) if v in known else len(known), v))
+
+
+def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5) -> tuple[str, dict[str, Any]]:
+    """The Markdown table of one group, from its CSVs alone, and the numbers behind it."""
+    finished, partial = study.group_runs_of(group, epochs)
+    name = f"**{task}**" if group == task else f"**{group}** ({task})"
+    lines = [
+        f"{name}: {epochs} epochs of {study.episodes_per_epoch} episodes, "
+        f"{study.eval_episodes} validation episodes per epoch; means over the last {last} epochs",
+        "",
+        "| variant | seeds | success rate (paper's metric) | final-step success "
+        "| first epoch with final-step success >= 0.9 |",
+        "|---|---|---|---|---|",
+    ]
+    numbers: dict[str, Any] = {}
+    per_variant: dict[str, dict[str, np.ndarray]] = {}
+    for variant in ordered_variants(list(finished)):
+        runs = finished[variant]
+        metrics = [run_metrics(runs[seed], last) for seed in sorted(runs)]
+        arrays = {key: np.array([m[key] for m in metrics]) for key in metrics[0]}
+        per_variant[variant] = arrays
+        cells = []
+        for key in ("success", "final"):
+            mean = float(np.mean(arrays[key]))
+            cells.append(_fmt(mean, *bootstrap_interval([arrays[key]], _mean)))
+            numbers[f"{variant}/{key}"] = mean
+        # A run that never reached 0.9 counts as epochs + 1 (censored), so the mean is a lower bound there.
+        to = np.where(np.isnan(arrays["epochs_to"]), epochs + 1, arrays["epochs_to"])
+        reached = int(np.sum(~np.isnan(arrays["epochs_to"])))
+        if reached:
+            mean_to = _fmt(float(np.mean(to)), *bootstrap_interval([to], _mean), digits=1)
+            cells.append(f"{mean_to} ({reached}/{len(to)} reached)")
+        else:
+            cells.append(f"not by epoch {epochs} (0/{len(to)})")
+        seeds = ", ".join(str(seed) for seed in sorted(runs))
+        lines.append(f"| {label(variant)} | {len(runs)} ({seeds}) | " + " | ".join(cells) + " |")
+    gains = []
+    # The paper's two headline numbers are for point reaching on its UR3 (our UR3Reach-v0, any servo);
+    # on other tasks the gains are shown without them.
+    on_paper_task = task.startswith("UR3Reach")
+    baselines = [b for b in PAPER_BASELINES if b in per_variant]
+    if "conther_v1" in per_variant and len(baselines) > 1:
+        v1 = per_variant["conther_v1"]["success"]
+        others = [per_variant[b]["success"] for b in baselines]
+
+        def over_mean(first: np.ndarray, *rest: np.ndarray, axis: int = -1) -> np.ndarray:
+            return 100 * (np.mean(first, axis=axis) - np.mean([np.mean(r, axis=axis) for r in rest], axis=0))
+
+        gain = float(over_mean(v1, *others))
+        numbers["gain_over_mean_pp"] = gain
+        names = ", ".join(label(b) for b in baselines)
+        gains.append(
+            f"- CONTHER-v1 over the mean of {names}: "
+            f"{_fmt(gain, *bootstrap_interval([v1, *others], over_mean), 1, True)} pp"
+            + (" (paper: +38.46)" if on_paper_task else "")
+        )
+
+    def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+        return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
+
+    for ours, other in PAIRS:
+        if ours in per_variant and other in per_variant:
+            a, b = per_variant[ours]["success"], per_variant[other]["success"]
+            gain = float(diff(a, b))
+            numbers["gain_over_" + other + "_pp" if ours == "conther_v1" else f"gain_{ours}_over_{other}_pp"] = gain
+            paper = " (paper: +28.21)" if (ours, other) == ("conther_v1", "td3_her") and on_paper_task else ""
+            interval = _fmt(gain, *bootstrap_interval([a, b], diff), 1, True)
+            gains.append(f"- {label(ours)} over {label(other)}: {interval} pp{paper}")
+    if not per_variant:  # nothing finished: the caption alone, no table without rows
+        lines = lines[:1]
+    if gains:
+        title = "Gain in success rate (paper's metric), percentage points [95 % bootstrap interval over seeds]:"
+        lines += ["", title, "", *gains]
+    if partial:
+        lines += ["", f"Not in the table (unfinished): {', '.join(partial)}."]
+    declared = [c for c in study.cells() if c.group == group]
+    folder = study.group_results(group)
+    missing = [f"{c.variant}/seed_{c.seed}" for c in declared if not (folder / c.variant / f"seed_{c.seed}.csv").is_file()]
+    if missing:
+        lines += ["", f"No results yet (queued or running): {', '.join(missing)}."]
+    return "\n".join(lines), numbers
+
+
+#: The studies' figure: success against env steps.
+SUCCESS_PANELS = (("success_rate", "success rate (validation transitions)"), ("final_success_rate", "final-step success"))
+#: The paper's panels (its Fig. 4), against epochs: what ``compare`` draws.
+PAPER_PANELS = (
+    ("actor_loss", "actor loss"),
+    ("critic_loss", "critic loss"),
+    ("mean_reward", "mean reward"),
+    ("success_rate", "success rate (validation transitions)"),
+)
+
+
+def plot_curves(
+    study: Study,
+    curves: dict[str, list[dict[str, np.ndarray]]],
+    title: str,
+    path: Path,
+    bands: bool = True,
+    panels: Sequence[tuple[str, str]] = SUCCESS_PANELS,
+    x: str = "timesteps",
+) -> Path | None:
+    """
+    Panels of CSV columns against env steps (or epochs): per line, the mean over its runs.
+
+    :param curves: label -> the runs (each a CSV's columns) of one line; a run that stopped solved is
+        shorter, and counts where it has epochs.
+    :param bands: Also shade the 95 % bootstrap band over runs.
+    :param x: ``timesteps`` (env steps at each epoch's end, as in the CSV) or ``epoch``.
+    :return: ``path``, or None when there is nothing to draw.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not curves:
+        return None
+    width = max(10, 4.2 * len(panels)) if len(curves) <= 6 else max(12, 4.6 * len(panels))
+    fig, axes = plt.subplots(1, len(panels), figsize=(width, 3.6 if len(curves) <= 6 else 4.2), squeeze=False)
+    for ax, (key, panel) in zip(axes[0], panels, strict=True):
+        for index, (name, runs) in enumerate(curves.items()):
+            longest = max(runs, key=lambda run: len(run["epoch"]))
+            values = np.stack([run[key] for run in runner.padded(runs)])
+            style = "-" if index < 10 else "--"  # matplotlib's cycle has 10 colours
+            with warnings.catch_warnings():  # an epoch no run has (the losses before the first update)
+                warnings.simplefilter("ignore", RuntimeWarning)
+                mean = np.nanmean(values, axis=0)
+            (line,) = ax.plot(longest[x], mean, style, label=f"{name} ({runner.seeds_label(len(runs))})")
+            if bands and len(runs) > 1:
+                columns = [column[~np.isnan(column)] for column in values.T]
+                band = np.array([bootstrap_interval([c], _mean, n_resamples=2000) for c in columns])
+                ax.fill_between(longest[x], band[:, 0], band[:, 1], color=line.get_color(), alpha=0.2)
+        ax.set_title(panel)
+        ax.set_xlabel(f"env steps (an epoch is {study.episodes_per_epoch} episodes)" if x == "timesteps" else "epoch")
+        if "success" in key:
+            ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8 if len(curves) <= 6 else 7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> Path | None:
+    """A group's variants: mean and 95 % bootstrap band over seeds."""
+    finished, _ = study.group_runs_of(group, epochs)
+    curves = {label(v): [finished[v][seed] for seed in sorted(finished[v])] for v in ordered_variants(list(finished))}
+    return plot_curves(study, curves, f"{study.name}, {group}: mean over seeds, 95 % bootstrap band", out / f"{group}.png")
+
+
+def _cell_runs(study: Study, last: int) -> dict[str, tuple[dict[str, str], dict[str, np.ndarray], list[int]]]:
+    """Per group of a factorial study: its levels, its finished runs' metrics (arrays over seeds) and their seeds."""
+    cells: dict[str, tuple[dict[str, str], dict[str, np.ndarray], list[int]]] = {}
+    for group in study.groups:
+        name = str(group.get("name", group["task"]))
+        (variant,) = study.group_variants(name)
+        runs = study.group_runs_of(name)[0].get(variant, {})
+        metrics = [run_metrics(runs[seed], last) for seed in sorted(runs)]
+        arrays = {key: np.array([m[key] for m in metrics]) for key in ("success", "final")}
+        cells[name] = ({k: str(v) for k, v in group["levels"].items()}, arrays, sorted(runs))
+    return cells
+
+
+def _design(study: Study, cells: dict[str, Any]) -> list[str] | None:
+    """The groups of the full 2^k design in the order of its corners (first factor slowest), or None if one is missing."""
+    by_levels = {tuple(levels[f] for f in study.factors): name for name, (levels, _, _) in cells.items()}
+    corners = list(itertools.product(*study.factors.values()))
+    if not all(corner in by_levels for corner in corners):
+        return None
+    return [by_levels[corner] for corner in corners]
+
+
+def factorial_report(study: Study, last: int = 5) -> str:
+    """
+    A factorial study's report, from the CSVs alone: every cell, each factor's main effect, the two-factor
+    interactions and the declared contrasts, each with its 95 % bootstrap interval over seeds.
+
+    The effects use the cells of the full design (each factor at its two declared levels). A main
+    effect is the mean over the cells at a factor's second level minus that at its first; an interaction
+    of two factors is how much the first's effect changes when the second goes from its first level to
+    its second (each simple effect averaged over the other factors). Seeds are resampled within each
+    cell; the cells are independent runs.
+    """
+    factors = study.factors
+    names = list(factors)
+    if any(len(levels) != 2 for levels in factors.values()):
+        raise ValueError(f"study {study.name}: the factorial report takes two levels per factor, got {factors}")
+    cells = _cell_runs(study, last)
+    lines = [
+        f"**{study.name}**: every cell of the design and the other arms, {study.eval_episodes} validation episodes per "
+        f"epoch; means over the last {last} epochs [95 % bootstrap interval over seeds]",
+        "",
+        "| cell | " + " | ".join(names) + " | seeds | success rate (paper's metric) | final-step success |",
+        "|---|" + "---|" * len(names) + "---|---|---|",
+    ]
+    for name, (levels, arrays, seeds) in cells.items():
+        if not seeds:
+            row = ["no finished run yet", "", ""]
+        else:
+            row = [f"{len(seeds)} ({', '.join(map(str, seeds))})"]
+            row += [_fmt(float(np.mean(arrays[k])), *bootstrap_interval([arrays[k]], _mean)) for k in ("success", "final")]
+        lines.append(f"| {name} | " + " | ".join(levels[f] for f in names) + " | " + " | ".join(row) + " |")
+    design = _design(study, cells)
+    samples = [cells[name][1]["success"] for name in design] if design else []
+    if not design or any(len(sample) < 2 for sample in samples):
+        lines += ["", "Effects: not yet (every cell of the full design needs at least two finished seeds)."]
+    else:
+        k = len(names)
+
+        def contrast(weights: np.ndarray) -> Any:
+            def statistic(*groups: np.ndarray, axis: int = -1) -> np.ndarray:
+                means = np.stack([np.mean(g, axis=axis) for g in groups])
+                return 100 * np.tensordot(weights, means, axes=(0, 0))
+
+            return statistic
+
+        # Corner i's level of factor f: bit (k - 1 - f) of i (itertools.product, first factor slowest).
+        signs = np.array([[1.0 if (i >> (k - 1 - f)) & 1 else -1.0 for f in range(k)] for i in range(2**k)])
+        lines += [
+            "",
+            f"Main effects, percentage points of success rate (second level minus first, over the {2**k} cells):",
+            "",
+        ]
+        for f, name in enumerate(names):
+            weights = signs[:, f] / 2 ** (k - 1)
+            value = float(contrast(weights)(*samples))
+            interval = bootstrap_interval(samples, contrast(weights))
+            lines.append(f"- {name} ({factors[name][0]} -> {factors[name][1]}): {_fmt(value, *interval, 1, True)}")
+        lines += ["", "Two-factor interactions (the change in the first factor's effect when the second changes), pp:", ""]
+        for f in range(k):
+            for g in range(f + 1, k):
+                weights = signs[:, f] * signs[:, g] / 2 ** (k - 2)
+                value = float(contrast(weights)(*samples))
+                low, high = bootstrap_interval(samples, contrast(weights))
+                clear = " (its interval excludes 0)" if low > 0 or high < 0 else ""
+                lines.append(f"- {names[f]} x {names[g]}: {_fmt(value, low, high, 1, True)}{clear}")
+    if study.contrasts:
+        lines += ["", contrasts_section(study, last)]
+    return "\n".join(lines)
+
+
+def _success_over_seeds(study: Study, item: str, last: int) -> np.ndarray:
+    """The paper's metric of every finished seed of a contrast item's runs."""
+    group, variant = study.contrast_runs(item)
+    runs = study.group_runs_of(group, variants=[variant])[0].get(variant, {})
+    return np.array([run_metrics(runs[seed], last)["success"] for seed in sorted(runs)])
+
+
+def contrasts_section(study: Study, last: int = 5) -> str:
+    """The declared contrasts: ours minus the baseline in the paper's metric, with the bootstrap interval over seeds."""
+
+    def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+        return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
+
+    lines = ["Contrasts, percentage points of success rate [95 % bootstrap interval over seeds]:", ""]
+    for ours, other in study.contrasts:
+        a, b = _success_over_seeds(study, ours, last), _success_over_seeds(study, other, last)
+        text = _fmt(float(diff(a, b)), *bootstrap_interval([a, b], diff), 1, True) if len(a) and len(b) else "not yet"
+        lines.append(f"- {ours} minus {other}: {text}")
+    return "\n".join(lines)
+
+
+def plot_cells(study: Study, out: Path) -> Path | None:
+    """Every group of a factorial study: the mean over its seeds (no bands: a dozen lines)."""
+    curves: dict[str, list[dict[str, np.ndarray]]] = {}
+    for group in study.groups:
+        name = str(group.get("name", group["task"]))
+        (variant,) = study.group_variants(name)
+        runs = study.group_runs_of(name)[0].get(variant, {})
+        if runs:
+            curves[name] = [runs[seed] for seed in sorted(runs)]
+    return plot_curves(study, curves, f"{study.name}: mean over seeds", out / "cells.png", bands=False)
+
+
+def compute_table(study: Study) -> str:
+    """Wall time and machine speed per finished run, from the ``.json`` files beside the CSVs."""
+    lines = ["| run | wall time (min) | matmul GFLOP/s at its start |", "|---|---|---|"]
+    for path in sorted(study.results.glob("*/*/seed_*.json")):
+        info = json.loads(path.read_text())
+        key = f"{path.parent.parent.name}/{path.parent.name}/{path.stem}"
+        wall = f"{info['wall_s'] / 60:.1f}"
+        epochs, timed = info.get("epochs"), info.get("epochs_timed")
+        if epochs and timed and timed < epochs:  # resumed: scaled to the whole run, and said so
+            wall = f"{info['wall_s'] / 60 * epochs / timed:.1f} (from {timed} of {epochs} epochs, resumed)"
+        lines.append(f"| {key} | {wall} | {info['matmul_gflops']:.0f} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
+def report(study: Study, last: int = 5) -> str:
+    """
+    Every group's table and figure (a factorial study: its cells and effects), from the CSVs alone.
+
+    Writes ``<results>/summary.md`` and returns its text.
+    """
+    study.results.mkdir(parents=True, exist_ok=True)
+    groups: dict[str, tuple[str, int]] = {}
+    for cell in study.cells():
+        groups.setdefault(cell.group, (cell.task, cell.epochs))
+    parts = []
+    if study.factors:
+        parts.append(factorial_report(study, last))
+        figure = plot_cells(study, study.results)
+        if figure is not None:
+            parts.append(f"![learning curves]({figure.name})")
+        groups = {}
+    for group, (task, epochs) in groups.items():
+        table, _ = group_table(study, group, task, epochs, last)
+        figure = plot_group(study, group, task, epochs, study.results)
+        parts.append(table + (f"\n\n![{group}]({figure.name})" if figure else ""))
+    if study.contrasts and not study.factors:
+        parts.append(contrasts_section(study, last))
+    compute = compute_table(study)
+    if compute:
+        parts.append("Compute per run (one torch thread each; machines differ about 3x, so the matmul speed):\n\n" + compute)
+    text = "\n\n".join(parts) + "\n"
+    (study.results / "summary.md").write_text(text)
+    return text
+
+
+def docs_block(study: Study, text: str, docs: Path) -> str:
+    """``text`` as the block of ``study`` in a Markdown file under ``docs``' folder (figure links made relative)."""
+    relative = os.path.relpath(study.results, docs.resolve().parent)
+    linked = text.replace("](", f"]({relative}/").replace(f"]({relative}/http", "](http")
+    return f"{DOCS_BEGIN.format(name=study.name)}\n{linked}{DOCS_END.format(name=study.name)}"
+
+
+def update_docs(study: Study, text: str, docs: Path) -> None:
+    """Replace (or append) the study's block in ``docs``."""
+    _replace_block(docs, DOCS_BEGIN.format(name=study.name), DOCS_END.format(name=study.name), docs_block(study, text, docs))
+
+
+def readme_table(study: Study, last: int = 5) -> str:
+    """The table of the study's first group alone (its header and rows), as the README shows it."""
+    group, (task, epochs) = next(iter({cell.group: (cell.task, cell.epochs) for cell in study.cells()}.items()))
+    table, _ = group_table(study, group, task, epochs, last)
+    return "\n".join(line for line in table.splitlines() if line.startswith("|"))
+
+
+def update_readme(study: Study, readme: Path) -> None:
+    """Rewrite the study's table block in ``readme``, which must already hold its markers."""
+    begin, end = README_BEGIN.format(name=study.name), README_END.format(name=study.name)
+    if begin not in readme.read_text():
+        raise SystemExit(f"{readme} has no line {begin!r}: put it, and {end!r} after it, where the table goes")
+    _replace_block(readme, begin, end, f"{begin}\n{readme_table(study)}\n{end}")
+
+
+def _replace_block(path: Path, begin: str, end: str, block: str) -> None:
+    content = path.read_text() if path.is_file() else ""
+    if begin in content and end in content:
+        head, rest = content.split(begin, 1)
+        content = head + block + rest.split(end, 1)[1]
+    else:
+        content = content.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(content)
