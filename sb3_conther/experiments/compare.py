@@ -25,6 +25,7 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -73,8 +74,12 @@ def _literal(value: str) -> object:
         return _Expression(value)
 
 
-def write_report(study: studies.Study, out: Path, last: int) -> tuple[Path, Path | None, str]:
-    """The study's table of the group into ``<out>/<env>_summary.md`` and the paper's panels into ``<env>_comparison.png``."""
+def write_report(study: studies.Study, out: Path, last: int) -> tuple[Path, Path | None, str, dict[str, list[Any]]]:
+    """
+    The study's table of the group into ``<out>/<env>_summary.md`` and the paper's panels into ``<env>_comparison.png``.
+
+    :return: The two paths, the table, and the finished runs per variant label that the figure drew.
+    """
     (cell, *_) = study.cells()
     table, _ = reports.group_table(study, cell.group, cell.task, cell.epochs, last)
     path = out / f"{cell.task}_summary.md"
@@ -83,7 +88,7 @@ def write_report(study: studies.Study, out: Path, last: int) -> tuple[Path, Path
     curves = {label(v): [finished[v][s] for s in sorted(finished[v])] for v in reports.ordered_variants(list(finished))}
     title = f"{cell.task}: mean over seeds, 95 % bootstrap band"
     figure = out / f"{cell.task}_comparison.png"
-    return path, reports.plot_curves(study, curves, title, figure, panels=reports.PAPER_PANELS, x="epoch"), table
+    return path, reports.plot_curves(study, curves, title, figure, panels=reports.PAPER_PANELS, x="epoch"), table, curves
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -157,7 +162,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.report is not None:
         if not study.group_runs_of(args.env)[0]:
             parser.error(f"no results under {results / args.env} for variants {args.variants} and seeds {args.seeds}")
-        path, figure, table = write_report(study, args.report, args.last)
+        path, figure, table, _ = write_report(study, args.report, args.last)
         print(f"{table}\n\nfigure: {figure}\ntable:  {path}")
         return
     if args.progress and len(cells) > 1:
@@ -179,15 +184,14 @@ def main(argv: Sequence[str] | None = None) -> None:
             if runner.finished(folder, cell.epochs, args.stop_when_solved):
                 videos = args.out / "videos" / f"{cell.variant}_seed_{cell.seed}"
                 print(f"video: {study.run(cell, args.threads).record_video(folder, args.video, videos)}", flush=True)
-    path, figure, table = write_report(study, args.out, args.last)
-    if "| " not in table:
+    path, figure, table, curves = write_report(study, args.out, args.last)
+    if not curves:
         print(f"no finished runs under {args.out} yet")
         return
     print("\n" + table)
-    finished, _ = study.group_runs_of(args.env)
-    for variant in reports.ordered_variants(list(finished)):
-        per_epoch = np.nanmean(np.stack([r["success_rate"] for r in runner.padded(list(finished[variant].values()))]), axis=0)
-        print(f"{label(variant)} success rate per epoch: {' '.join(f'{v:.2f}' for v in per_epoch)}")
+    for name, runs in curves.items():
+        per_epoch = np.nanmean(np.stack([run["success_rate"] for run in runner.padded(runs)]), axis=0)
+        print(f"{name} success rate per epoch: {' '.join(f'{v:.2f}' for v in per_epoch)}")
     print(f"\nwall time of this command: {time.perf_counter() - start:.0f} s")
     print(f"figure: {figure}\ntable:  {path}")
 

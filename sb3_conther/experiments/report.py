@@ -237,10 +237,11 @@ def plot_curves(
         return None
     width = max(10, 4.2 * len(panels)) if len(curves) <= 6 else max(12, 4.6 * len(panels))
     fig, axes = plt.subplots(1, len(panels), figsize=(width, 3.6 if len(curves) <= 6 else 4.2), squeeze=False)
+    # Once per line, not per panel: the runs padded to the longest, and that run's x values.
+    lines = {name: (runner.padded(runs), max(runs, key=lambda run: len(run["epoch"]))) for name, runs in curves.items()}
     for ax, (key, panel) in zip(axes[0], panels, strict=True):
-        for index, (name, runs) in enumerate(curves.items()):
-            longest = max(runs, key=lambda run: len(run["epoch"]))
-            values = np.stack([run[key] for run in runner.padded(runs)])
+        for index, (name, (runs, longest)) in enumerate(lines.items()):
+            values = np.stack([run[key] for run in runs])
             style = "-" if index < 10 else "--"  # matplotlib's cycle has 10 colours
             with warnings.catch_warnings():  # an epoch no run has (the losses before the first update)
                 warnings.simplefilter("ignore", RuntimeWarning)
