@@ -649,13 +649,13 @@ def test_an_added_sentence_with_a_made_up_figure_fails() -> None:
     assert "'0.626'" in problem and "it names no study" in problem
 
 
-def _changed(figure: str) -> str:
-    """``figure`` (its first number) changed by 0.1 (by 1 for an integer), written the same way."""
+def _changed(figure: str, steps: int = 1) -> str:
+    """``figure`` (its first number) changed by ``steps`` tenths (units for an integer), written the same way."""
     number = BARE.search(figure.lstrip("[")) if figure.startswith("[") else BARE.match(figure)
     assert number is not None
     digits = number.group().lstrip("+-")
     places = len(digits.split(".")[1]) if "." in digits else 0
-    value = float(number.group()) + (0.1 if places else 1)
+    value = float(number.group()) + steps * (0.1 if places else 1)
     sign = "+" if number.group().startswith("+") or (number.group().startswith("-") and value >= 0) else ""
     offset = figure.index(number.group())
     return figure[:offset] + f"{sign}{value:.{places}f}" + figure[offset + len(number.group()) :]
@@ -667,8 +667,11 @@ def test_changing_any_figure_of_the_prose_by_a_tenth_fails() -> None:
     assert len(figures) > 100
     passed = []
     for match in figures:
-        changed = text[: match.start()] + _changed(match.group()) + text[match.end() :]
-        if not added_problems(changed, prose_problems):
+        # A change can land on another figure of the same block (0.185 -> 0.285 where a cell reads
+        # 0.285), which no check can tell from a citation of it: a figure passes only if changes by
+        # one, two and three tenths all get through.
+        changes = (text[: match.start()] + _changed(match.group(), steps) + text[match.end() :] for steps in (1, 2, 3))
+        if not any(added_problems(changed, prose_problems) for changed in changes):
             passed.append(f"{match.group()!r} -> {_changed(match.group())!r} in {text[match.start() - 40 : match.end()]!r}")
     assert not passed, "changed figures the check let through:\n" + "\n".join(passed)
 
