@@ -355,16 +355,6 @@ CLAIMS = [
         ],
     ),
     Claim(
-        "{} on seed 0, {} over the same MLP on one step",
-        lambda: [
-            f"{decomposition_seed0('mlp_stack6-paper-episode')['success']:.3f}",
-            pp(
-                decomposition_seed0("mlp_stack6-paper-episode")["success"]
-                - decomposition_seed0("mlp-paper-episode")["success"]
-            ),
-        ],
-    ),
-    Claim(
         "Seed 1 disagrees there: the transformer on one token with TD3's loss and delayed targets reached {}",
         lambda: [f"{decomposition_seed0('transformer-td3-delayed', seed=1)['success']:.3f}"],
     ),
