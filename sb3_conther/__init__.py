@@ -5,12 +5,7 @@ from sb3_conther.conther import CONTHER
 from sb3_conther.core.buffers import ContextHerReplayBuffer, GoalStrategy
 from sb3_conther.core.layers import ContextTransformerExtractor, TransformerSettings, TrXLIEncoder
 from sb3_conther.core.mlp_policies import MlpSACPolicy, MlpTD3Policy, MlpTQCPolicy, register_mlp_policy_aliases
-from sb3_conther.core.policies import (
-    TransformerSACPolicy,
-    TransformerTD3Policy,
-    TransformerTQCPolicy,
-    register_policy_aliases,
-)
+from sb3_conther.core.policies import TransformerSACPolicy, TransformerTD3Policy, TransformerTQCPolicy, register_policy_aliases
 from sb3_conther.core.wrappers import ContextWindowWrapper
 from sb3_conther.protocol.callbacks import EpochEvalCallback
 from sb3_conther.version import __version__

@@ -1,7 +1,4 @@
-"""``python -m sb3_conther.compare``: the command line of side-by-side comparisons, :mod:`sb3_conther.experiments.compare`.
-
-Imported, this name is that module itself (``from sb3_conther import compare``).
-"""
+"""``python -m sb3_conther.compare``: the command line of :mod:`sb3_conther.experiments.compare`, which it is when imported."""
 
 import sys
 

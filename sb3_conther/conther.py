@@ -37,12 +37,7 @@ TARGET_UPDATE_MODES = ("episode", "delayed")
 
 
 def context_len_of(observation_space: spaces.Space) -> int | None:
-    """
-    K of a goal-env space: a (K+1)-step window gives K, a plain goal Dict 0.
-
-    :param observation_space: An observation space.
-    :return: The context length, or None when the space is not a goal-env Dict.
-    """
+    """K of a goal-env space (a plain goal Dict: 0), or None when the space is not a goal-env Dict."""
     if not isinstance(observation_space, spaces.Dict) or "desired_goal" not in observation_space.spaces:
         return None
     window_len = window_len_of(observation_space)
@@ -50,12 +45,7 @@ def context_len_of(observation_space: spaces.Space) -> int | None:
 
 
 def check_context_len(expected: spaces.Space, given: spaces.Space) -> None:
-    """
-    Raise a ValueError naming ``context_len`` when two goal-env spaces carry windows of different lengths.
-
-    :param expected: The space the model was built for.
-    :param given: The new environment's space.
-    """
+    """Raise a ValueError naming ``context_len`` when the env's space (``given``) has another window than the model's."""
     expected_k, given_k = context_len_of(expected), context_len_of(given)
     if expected_k is not None and given_k is not None and expected_k != given_k:
         raise ValueError(
@@ -66,12 +56,7 @@ def check_context_len(expected: spaces.Space, given: spaces.Space) -> None:
 
 
 def check_saved_algorithm(data: dict[str, Any], loader: str) -> None:
-    """
-    Raise a ValueError that names the algorithm a zip was saved by when it is not a TD3 policy's.
-
-    :param data: The zip's data (``load_from_zip_file``).
-    :param loader: The class ``load`` was called on.
-    """
+    """Raise a ValueError that names the algorithm a zip's ``data`` was saved by when it is not a TD3 policy's."""
     policy = data.get("policy_class")
     if not isinstance(policy, type) or issubclass(policy, TD3Policy):
         return
@@ -92,34 +77,15 @@ class CONTHER(TD3):
     the context window read by ``"ContextTransformerPolicy"`` and goals relabelled by
     ``sb3_conther.ContextHerReplayBuffer``, and whose target networks move as in Algorithm 1: one
     soft update per ``train`` call (per episode with ``train_freq=(1, "episode")``), after that
-    call's gradient steps. Everything else (critic targets, target policy smoothing, delayed actor
-    updates) is TD3's. ``CONTHER(action_l2=0, actor_q="q1", target_update="delayed", tau=...)`` trains
-    exactly as ``TD3(tau=...)``: only CONTHER's default ``tau`` (0.05) differs from TD3's (0.005).
+    call's gradient steps. Everything else is TD3's: ``CONTHER(action_l2=0, actor_q="q1",
+    target_update="delayed", tau=0.005)`` trains exactly as ``TD3()``. The arguments not listed are TD3's.
 
     Paper: https://arxiv.org/abs/2503.15895
 
     :param policy: The policy model to use ("ContextTransformerPolicy", "MultiInputPolicy", ...).
-    :param env: The environment to learn from (if registered in Gym, can be str).
-    :param learning_rate: Learning rate for Adam, for actor and critics; can be a function of the
-        remaining progress (from 1 to 0).
-    :param buffer_size: Size of the replay buffer.
-    :param learning_starts: How many steps of the model to collect transitions for before learning starts.
-    :param batch_size: Minibatch size for each gradient update.
-    :param tau: The soft update coefficient ("Polyak update", between 0 and 1). 0.05 by default: the HER
-        baselines' polyak 0.95, applied once per episode (``target_update="episode"``); TD3's 0.005 is
-        meant for an update after every delayed actor step.
-    :param gamma: The discount factor.
-    :param train_freq: Update the model every ``train_freq`` steps, or a tuple like ``(1, "episode")``.
-    :param gradient_steps: How many gradient steps to do after each rollout (-1: as many as env steps).
-    :param action_noise: The action noise type (None by default).
-    :param replay_buffer_class: Replay buffer class; ``sb3_conther.ContextHerReplayBuffer`` for windowed
-        observations.
-    :param replay_buffer_kwargs: Keyword arguments to pass to the replay buffer on creation.
-    :param optimize_memory_usage: Enable a memory efficient variant of the replay buffer.
-    :param n_steps: n-step returns (only with ``replay_buffer_class=None``, as in TD3).
-    :param policy_delay: The actor and target networks are updated once every ``policy_delay`` critic updates.
-    :param target_policy_noise: Standard deviation of Gaussian noise added to the target policy (smoothing noise).
-    :param target_noise_clip: Limit for the absolute value of the target policy smoothing noise.
+    :param tau: The soft update coefficient. 0.05 by default: the HER baselines' polyak 0.95, applied once
+        per episode (``target_update="episode"``); TD3's 0.005 is meant for an update after every delayed actor step.
+    :param replay_buffer_class: Replay buffer class; ``sb3_conther.ContextHerReplayBuffer`` for windowed observations.
     :param action_l2: alpha, the weight of the action penalty ``mean(mu(s)^2)`` (mean over batch and action
         dimensions). 1.0 as in the HER baselines (``action_l2`` in OpenAI baselines' ``her/experiment/config.py``,
         applied to actions scaled to [-1, 1], as SB3's actor outputs are); 0 with ``actor_q="q1"`` gives TD3.
@@ -128,13 +94,6 @@ class CONTHER(TD3):
     :param target_update: ``"episode"`` (Algorithm 1: one polyak step of the actor and critic targets
         after all gradient steps of a ``train`` call) or ``"delayed"`` (TD3: one after every delayed
         actor update, ``policy_delay``).
-    :param stats_window_size: Window size for the rollout logging (success rate, episode length, reward).
-    :param tensorboard_log: The log location for tensorboard (if None, no logging).
-    :param policy_kwargs: Additional arguments to be passed to the policy on creation.
-    :param verbose: Verbosity level: 0 no output, 1 info, 2 debug.
-    :param seed: Seed for the pseudo random generators.
-    :param device: Device (cpu, cuda, ...) on which the code should be run.
-    :param _init_setup_model: Whether or not to build the network at the creation of the instance.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -267,9 +226,6 @@ class CONTHER(TD3):
             if env is None or "Observation spaces do not match" not in str(error):
                 raise
             # SB3's message prints both spaces in full; say which setting differs when it is the window.
-            if isinstance(path, io.BufferedIOBase):
-                path.seek(0)
-            data, _, _ = load_from_zip_file(path, device="cpu", custom_objects=custom_objects)
             if data is not None:
                 check_context_len(data["observation_space"], env.observation_space)
                 legacy.check_goal_not_copied(data["observation_space"], env.observation_space)
@@ -296,13 +252,7 @@ class CONTHER(TD3):
         )
 
     def _actor_q_values(self, observations: PyTorchObs, actions: th.Tensor) -> th.Tensor:
-        """
-        Q term of the actor loss, with critic encoders frozen (gradient flows through ``actions`` only).
-
-        :param observations: Batch of observations.
-        :param actions: The actor's actions for them.
-        :return: ``min_j Q_j(s, a)`` or ``Q_1(s, a)``, shape (batch, 1).
-        """
+        """``min_j Q_j(s, a)`` or ``Q_1(s, a)``, (batch, 1), the critic frozen: the gradient reaches ``actions`` only."""
         if self.actor_q == "q1":
             return self.critic.q1_forward(observations, actions)  # type: ignore[arg-type]
         critic: Any = self.critic
@@ -316,12 +266,7 @@ class CONTHER(TD3):
         return th.min(th.cat(q_values, dim=1), dim=1, keepdim=True).values
 
     def actor_loss(self, observations: PyTorchObs) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-        """
-        The paper's actor loss, ``mean(alpha * mu(s)^2 - min_j Q_j(s, mu(s)))`` (Algorithm 1).
-
-        :param observations: Batch of observations.
-        :return: The loss, its action penalty ``alpha * mean(mu(s)^2)`` and its Q term ``mean(Q)``.
-        """
+        """The paper's actor loss ``mean(alpha * mu(s)^2 - min_j Q_j(s, mu(s)))`` (Algorithm 1), its penalty and its Q term."""
         actions = self.actor(observations)
         penalty = self.action_l2 * actions.pow(2).mean()
         q_term = self._actor_q_values(observations, actions).mean()
@@ -329,11 +274,8 @@ class CONTHER(TD3):
 
     def critic_loss(self, data: Any) -> th.Tensor:
         """
-        TD3's critic loss on a batch: the sum over critics of the mean squared error to the clipped
-        double-Q target with target policy smoothing (Algorithm 1, ``y_i`` and ``L_j``).
-
-        :param data: A replay buffer sample.
-        :return: The loss (a scalar with its graph; the target carries none).
+        TD3's critic loss on a replay buffer sample: the sum over critics of the mean squared error to the
+        clipped double-Q target with target policy smoothing (Algorithm 1, ``y_i`` and ``L_j``).
         """
         discounts = data.discounts if data.discounts is not None else self.gamma
         with th.no_grad():

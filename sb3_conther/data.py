@@ -1,8 +1,5 @@
-"""The files shipped inside the package, as rl_zoo3 ships its own hyperparameters.
-
-In a checkout, ``sb3_conther/hyperparams`` and ``sb3_conther/studies`` are links to the top-level
-folders of the same names; in an installed wheel they are copies.
-"""
+"""The files shipped inside the package, as rl_zoo3 ships its own hyperparameters (in a checkout, links to the
+top-level folders of the same names; in an installed wheel, copies)."""
 
 from pathlib import Path
 

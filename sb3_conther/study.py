@@ -1,7 +1,4 @@
-"""``python -m sb3_conther.study``: the command line of the studies, :mod:`sb3_conther.experiments.study`.
-
-Imported, this name is that module itself (``from sb3_conther import study``).
-"""
+"""``python -m sb3_conther.study``: the command line of :mod:`sb3_conther.experiments.study`, which it is when imported."""
 
 import sys
 

@@ -45,9 +45,7 @@ class GoalStrategy(Enum):
 
     @classmethod
     def parse(cls, strategy: GoalStrategy | GoalSelectionStrategy | str) -> GoalStrategy:
-        if isinstance(strategy, cls):
-            return strategy
-        if isinstance(strategy, GoalSelectionStrategy):
+        if isinstance(strategy, (cls, GoalSelectionStrategy)):
             return cls[strategy.name]
         if isinstance(strategy, str) and strategy.upper() in cls.__members__:
             return cls[strategy.upper()]
@@ -59,11 +57,7 @@ class GoalStrategy(Enum):
 
 def upstream_strategy(strategy: GoalStrategy) -> GoalSelectionStrategy:
     """SB3's enum member for one of its own strategies; ``next`` is not SB3's, and never reaches its sampling."""
-    return (
-        GoalSelectionStrategy[strategy.name]
-        if strategy.name in GoalSelectionStrategy.__members__
-        else GoalSelectionStrategy.FUTURE
-    )
+    return GoalSelectionStrategy.__members__.get(strategy.name, GoalSelectionStrategy.FUTURE)
 
 
 def resolve_callable(path: str) -> Callable:
@@ -89,37 +83,28 @@ class ContextHerReplayBuffer(HerReplayBuffer):
     Context Hindsight Experience Replay buffer (CONTHER, section II-B).
     Paper: CONTHER: Context-Aware Reinforcement Learning for Robotic Manipulation with Sparse Rewards
 
-    Takes the windowed observations of :class:`sb3_conther.ContextWindowWrapper` but stores only the
-    last step of each (memory as plain HER). At sample time it rebuilds the (batch, K+1, dim) windows
-    of observations and next observations from the stored steps of the same episode and env column,
-    clamped to the episode start, which reproduces the wrapper's padding exactly. Relabelled samples
-    get one new goal in every position of the window; their reward comes from the next achieved goal
-    and that goal. VecNormalize statistics apply to the rebuilt windows.
+    Takes the windows of :class:`sb3_conther.ContextWindowWrapper` but stores only their last step
+    (HER's memory). At sample time it rebuilds the (batch, K+1, dim) windows at t and t+1 from the
+    stored steps of the same episode and env column, clamped to the episode start, which reproduces
+    the wrapper's padding exactly. A relabelled sample gets its new goal in every step of the window,
+    and its reward from the next achieved goal and that goal. VecNormalize sees the rebuilt windows.
+    On a space with no window the class behaves exactly as :class:`~stable_baselines3.HerReplayBuffer`.
 
-    A space is windowed when ``desired_goal`` has one more axis than ``achieved_goal``. On a space
-    with no window the class behaves exactly as :class:`~stable_baselines3.HerReplayBuffer`.
+    The arguments not listed are HerReplayBuffer's.
 
     :param buffer_size: Max number of steps stored (per env column)
     :param observation_space: Observation space, windowed or not
-    :param action_space: Action space
-    :param env: The training VecEnv (used for ``compute_reward`` and the env's relabel rule)
-    :param device: PyTorch device
-    :param n_envs: Number of parallel environments
-    :param optimize_memory_usage: Not supported (as in HerReplayBuffer)
-    :param handle_timeout_termination: Bootstrap through truncations
-    :param n_sampled_goal: Relabelled transitions per real one (the share relabelled is k/(k+1));
-        0 gives no relabelling, the paper's TD3+Context baseline.
+    :param env: The training VecEnv (for ``compute_reward`` and the env's relabel rule)
+    :param n_sampled_goal: Relabelled transitions per real one (k/(k+1) of a batch); 0: no relabelling,
+        the paper's TD3+Context baseline.
     :param goal_selection_strategy: ``future``, ``final``, ``episode`` or ``next`` (string or enum)
-    :param copy_info_dict: Store infos and pass them to ``compute_reward``
     :param context_len: Optional check: the K the observation space must carry (windows of K+1)
-    :param relabel_goal: How a new achieved goal becomes a new desired goal when the desired goal is
-        more than a point: a function ``f(desired_goal, new_target) -> desired_goal`` given by an
-        importable name (``"package.module:function"``) or a module-level function, so the buffer still
-        pickles. It gets goals (batch, G) or whole windows (batch, K+1, G) with one new target
-        (batch, A) per row, and returns goals of the shape it got. ``None`` uses the env's
-        ``relabel_goal`` method (same signature) if it has one, else the achieved goal itself in every
-        step (which needs goals of equal size). The task's rule belongs to the env: the buffer holds
-        no task knowledge.
+    :param relabel_goal: How a new achieved goal becomes the desired goal when that is more than a
+        point: ``f(desired_goal, new_target) -> desired_goal``, an importable name
+        (``"package.module:function"``) or a module-level function, so the buffer still pickles. It gets
+        goals (batch, G) or windows (batch, K+1, G) and one target (batch, A) per row, and returns the
+        shape it got. ``None``: the env's ``relabel_goal`` method if it has one (the task's rule belongs
+        to the env), else the achieved goal itself in every step (goals of equal size).
     """
 
     def __init__(
@@ -141,7 +126,8 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         check_goal_space(observation_space, what="ContextHerReplayBuffer's observation space")
         if n_sampled_goal < 0:
             raise ValueError(f"n_sampled_goal must be >= 0 (0 turns relabelling off), got {n_sampled_goal}.")
-        strategy = GoalStrategy.parse(goal_selection_strategy)
+        #: This buffer's rule; HerReplayBuffer keeps its own enum in ``goal_selection_strategy``.
+        self.goal_strategy = GoalStrategy.parse(goal_selection_strategy)
         self.window_len = self._checked_window_len(observation_space)
         if context_len is not None and self.window_len is not None and context_len + 1 != self.window_len:
             raise ValueError(
@@ -153,10 +139,7 @@ class ContextHerReplayBuffer(HerReplayBuffer):
                 f"context_len={context_len} but the observation space has no window; "
                 f"wrap the env in sb3_conther.ContextWindowWrapper(env, context_len={context_len})."
             )
-        window_space = observation_space
         step_space = self._step_space(observation_space) if self.window_len is not None else observation_space
-        #: This buffer's rule; HerReplayBuffer keeps its own enum in ``goal_selection_strategy``.
-        self.goal_strategy = strategy
         super().__init__(
             buffer_size,
             step_space,
@@ -167,13 +150,15 @@ class ContextHerReplayBuffer(HerReplayBuffer):
             optimize_memory_usage=optimize_memory_usage,
             handle_timeout_termination=handle_timeout_termination,
             n_sampled_goal=n_sampled_goal,
-            goal_selection_strategy=upstream_strategy(strategy),
+            goal_selection_strategy=upstream_strategy(self.goal_strategy),
             copy_info_dict=copy_info_dict,
         )
-        self.observation_space = window_space
+        self.observation_space = observation_space
         self.step_space = step_space
-        self.windowed_keys = tuple(k for k in window_space.spaces if k != "achieved_goal") if self.window_len else ()
-        if relabel_goal is not None and not isinstance(relabel_goal, str):
+        self.windowed_keys = tuple(k for k in observation_space.spaces if k != "achieved_goal") if self.window_len else ()
+        if isinstance(relabel_goal, str):
+            resolve_callable(relabel_goal)  # fail now, not at the first gradient step
+        elif relabel_goal is not None:
             try:
                 pickle.dumps(relabel_goal)
             except Exception as error:
@@ -181,8 +166,6 @@ class ContextHerReplayBuffer(HerReplayBuffer):
                     f"relabel_goal={relabel_goal!r} cannot be pickled ({error}), so the buffer could not be saved; "
                     "pass a module-level function or its importable name 'package.module:function'."
                 ) from error
-        elif isinstance(relabel_goal, str):
-            resolve_callable(relabel_goal)  # fail now, not at the first gradient step
         self.relabel_goal = relabel_goal
         self._relabel_fn: RelabelFn | None = None
         self._env_relabel: bool | None = None
@@ -195,21 +178,15 @@ class ContextHerReplayBuffer(HerReplayBuffer):
                 "method (the UR3 trajectory tasks have one) or pass relabel_goal='package.module:function'."
             )
 
-    # ------------------------------------------------------------------ spaces
     @staticmethod
     def _checked_window_len(space: spaces.Dict) -> int | None:
         """K+1 for a windowed goal space, None for a plain one; ValueError for an inconsistent one."""
         goal_shape = space["desired_goal"].shape or ()
         achieved_shape = space["achieved_goal"].shape or ()
         obs_shape = space["observation"].shape or ()
-        window_len = window_len_of(space)
-        if window_len is None:
-            if (
-                len(achieved_shape) == 2
-                and len(goal_shape) == 2
-                and len(obs_shape) == 2
-                and achieved_shape[0] == goal_shape[0]
-            ):
+        window = window_len_of(space)
+        if window is None:
+            if len(achieved_shape) == len(goal_shape) == len(obs_shape) == 2 and achieved_shape[0] == goal_shape[0]:
                 raise ValueError(
                     f"achieved_goal has shape {achieved_shape}, a window; it must be the current step only, shape "
                     f"({achieved_shape[-1]},). Build windows with sb3_conther.ContextWindowWrapper, which leaves "
@@ -221,20 +198,17 @@ class ContextHerReplayBuffer(HerReplayBuffer):
                     "window both with sb3_conther.ContextWindowWrapper."
                 )
             return None
-        window = window_len
         if window < 1:
             raise ValueError(f"desired_goal has an empty window, shape {goal_shape}.")
-        lengths = {key: sub.shape[0] for key, sub in space.spaces.items() if key != "achieved_goal" and sub.shape}
-        for key, sub in space.spaces.items():
-            if key == "achieved_goal":
-                continue
-            if sub.shape is None or len(sub.shape) < 2 or sub.shape[0] != window:
-                raise ValueError(
-                    f"Windows of different lengths across keys: {lengths} (desired_goal has {window} steps); every "
-                    "key but achieved_goal needs the same K+1 steps. Wrap the raw env once in "
-                    "sb3_conther.ContextWindowWrapper."
-                )
-        return int(window)
+        shapes = {key: sub.shape or () for key, sub in space.spaces.items() if key != "achieved_goal"}
+        if any(len(shape) < 2 or shape[0] != window for shape in shapes.values()):
+            lengths = {key: shape[0] for key, shape in shapes.items() if shape}
+            raise ValueError(
+                f"Windows of different lengths across keys: {lengths} (desired_goal has {window} steps); every "
+                "key but achieved_goal needs the same K+1 steps. Wrap the raw env once in "
+                "sb3_conther.ContextWindowWrapper."
+            )
+        return window
 
     @staticmethod
     def _step_space(space: spaces.Dict) -> spaces.Dict:
@@ -249,7 +223,6 @@ class ContextHerReplayBuffer(HerReplayBuffer):
                 raise ValueError(f"Windowed key '{key}' must be a Box, got {sub}.")
         return spaces.Dict(step_spaces)
 
-    # ------------------------------------------------------------------ storage
     def add(  # type: ignore[override]
         self,
         obs: dict[str, np.ndarray],
@@ -259,27 +232,21 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         done: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
-        if self.window_len is not None:
-            obs = self._last_step(obs)
-            next_obs = self._last_step(next_obs)
-        super().add(obs, next_obs, action, reward, done, infos)
+        super().add(self._last_step(obs), self._last_step(next_obs), action, reward, done, infos)
 
     def _last_step(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        assert self.window_len is not None
-        out = {}
-        for key, value in obs.items():
-            value = np.asarray(value)
-            if key in self.windowed_keys:
-                if value.ndim != 3 or value.shape[1] != self.window_len:
-                    raise ValueError(
-                        f"ContextHerReplayBuffer.add got '{key}' of shape {value.shape}; expected (n_envs, "
-                        f"{self.window_len}, dim) windows from ContextWindowWrapper(context_len={self.window_len - 1})."
-                    )
-                value = value[:, -1]
-            out[key] = value
+        if self.window_len is None:
+            return obs
+        out = {key: np.asarray(value) for key, value in obs.items()}
+        for key in self.windowed_keys:
+            if out[key].ndim != 3 or out[key].shape[1] != self.window_len:
+                raise ValueError(
+                    f"ContextHerReplayBuffer.add got '{key}' of shape {out[key].shape}; expected (n_envs, "
+                    f"{self.window_len}, dim) windows from ContextWindowWrapper(context_len={self.window_len - 1})."
+                )
+            out[key] = out[key][:, -1]
         return out
 
-    # ------------------------------------------------------------------ windows
     def _window_indices(self, batch_indices: np.ndarray, env_indices: np.ndarray) -> np.ndarray:
         """(batch, K+1) buffer rows of the steps t-K..t, clamped to the first step of the episode."""
         assert self.window_len is not None
@@ -293,68 +260,35 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         self, batch_indices: np.ndarray, env_indices: np.ndarray
     ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """Observation windows at t and t+1, unnormalised, as new arrays."""
-        if self.window_len is None:
-            obs = {key: value[batch_indices, env_indices] for key, value in self.observations.items()}
-            next_obs = {key: value[batch_indices, env_indices] for key, value in self.next_observations.items()}
-            return obs, next_obs
-        rows = self._window_indices(batch_indices, env_indices)
-        cols = env_indices[:, None]
+        rows = self._window_indices(batch_indices, env_indices) if self.windowed_keys else None
         obs, next_obs = {}, {}
         for key, stored in self.observations.items():
-            if key in self.windowed_keys:
-                window = stored[rows, cols]
-                obs[key] = window
+            next_step = self.next_observations[key][batch_indices, env_indices]
+            if rows is not None and key in self.windowed_keys:
+                obs[key] = stored[rows, env_indices[:, None]]
                 # The next window is this one shifted by one plus the stored next step. Clamping
                 # next-step indices instead would put o_1 in place of o_0's padding at t = 0.
-                next_obs[key] = np.concatenate(
-                    (window[:, 1:], self.next_observations[key][batch_indices, env_indices][:, None]), axis=1
-                )
+                next_obs[key] = np.concatenate((obs[key][:, 1:], next_step[:, None]), axis=1)
             else:
                 obs[key] = stored[batch_indices, env_indices]
-                next_obs[key] = self.next_observations[key][batch_indices, env_indices]
+                next_obs[key] = next_step
         return obs, next_obs
 
-    def _samples(
-        self,
-        obs: dict[str, np.ndarray],
-        next_obs: dict[str, np.ndarray],
-        rewards: np.ndarray,
-        batch_indices: np.ndarray,
-        env_indices: np.ndarray,
-        env: VecNormalize | None,
-    ) -> DictReplayBufferSamples:
-        # Normalisation sees whole windows: VecNormalize's statistics have the windowed shape.
-        obs_ = self._normalize_obs(obs, env)
-        next_obs_ = self._normalize_obs(next_obs, env)
-        assert isinstance(obs_, dict) and isinstance(next_obs_, dict)
-        # Every array here was just gathered (a fresh copy), so torch may share its memory:
-        # th.tensor's second copy of (batch, K+1, dim) windows was most of the sampling time.
-        return DictReplayBufferSamples(
-            observations={key: self._as_tensor(value) for key, value in obs_.items()},
-            actions=self._as_tensor(self.actions[batch_indices, env_indices]),
-            next_observations={key: self._as_tensor(value) for key, value in next_obs_.items()},
-            # Only dones that are not due to timeouts end the bootstrap
-            dones=self._as_tensor(
-                (self.dones[batch_indices, env_indices] * (1 - self.timeouts[batch_indices, env_indices])).reshape(-1, 1)
-            ),
-            rewards=self._as_tensor(self._normalize_reward(rewards.reshape(-1, 1), env)),
-        )
-
     def _as_tensor(self, array: np.ndarray) -> th.Tensor:
+        # Every array here was just gathered (a fresh copy), so torch may share its memory rather than
+        # copy the (batch, K+1, dim) windows a second time.
         return th.as_tensor(np.ascontiguousarray(array), device=self.device)
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> DictReplayBufferSamples:  # type: ignore[override]
         """
-        Sample a batch of windows; the last ``her_ratio`` share of it is relabelled.
+        Sample a batch of windows, the last ``her_ratio`` share relabelled, normalised by ``env`` (a VecNormalize) if given.
 
-        Draws indices exactly as HerReplayBuffer.sample does (same random stream, real samples
-        first), but gathers the whole batch once and relabels the virtual rows in place. Point goals
-        without a window, under SB3's strategies, go through HerReplayBuffer.sample itself.
-
-        :param batch_size: Number of transitions
-        :param env: VecNormalize whose statistics normalise the windows, if any
+        Draws indices as HerReplayBuffer.sample does (same random stream, real samples first), but
+        gathers the batch once and relabels the virtual rows in place. Point goals without a window,
+        under SB3's strategies and with no relabel rule, go through HerReplayBuffer.sample itself.
         """
-        if self.window_len is None and self.goal_strategy is not GoalStrategy.NEXT and not self._has_rule():
+        plain = self.window_len is None and self.goal_strategy is not GoalStrategy.NEXT
+        if plain and self.relabel_goal is None and not self._env_has_relabel():
             return super().sample(batch_size, env)  # SB3's own relabelling, draw for draw
         is_valid = self.ep_length > 0
         if not np.any(is_valid):
@@ -373,7 +307,20 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         if n_virtual > 0:
             virtual = slice(batch_size - n_virtual, batch_size)
             rewards[virtual] = self._relabel_rows(obs, next_obs, batch_indices[virtual], env_indices[virtual], virtual)
-        return self._samples(obs, next_obs, rewards, batch_indices, env_indices, env)
+        # Normalisation sees whole windows: VecNormalize's statistics have the windowed shape.
+        obs_ = self._normalize_obs(obs, env)
+        next_obs_ = self._normalize_obs(next_obs, env)
+        assert isinstance(obs_, dict) and isinstance(next_obs_, dict)
+        return DictReplayBufferSamples(
+            observations={key: self._as_tensor(value) for key, value in obs_.items()},
+            actions=self._as_tensor(self.actions[batch_indices, env_indices]),
+            next_observations={key: self._as_tensor(value) for key, value in next_obs_.items()},
+            # Only dones that are not due to timeouts end the bootstrap
+            dones=self._as_tensor(
+                (self.dones[batch_indices, env_indices] * (1 - self.timeouts[batch_indices, env_indices])).reshape(-1, 1)
+            ),
+            rewards=self._as_tensor(self._normalize_reward(rewards.reshape(-1, 1), env)),
+        )
 
     def _relabel_rows(
         self,
@@ -391,10 +338,7 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         goals = np.concatenate((obs["desired_goal"][rows], next_obs["desired_goal"][rows]))
         relabelled = self._relabel(goals, np.concatenate((new_target, new_target)))
         obs["desired_goal"][rows], next_obs["desired_goal"][rows] = relabelled[:n_rows], relabelled[n_rows:]
-        if self.copy_info_dict:
-            infos = copy.deepcopy(self.infos[batch_indices, env_indices])
-        else:
-            infos = [{} for _ in range(n_rows)]
+        infos = copy.deepcopy(self.infos[batch_indices, env_indices]) if self.copy_info_dict else [{} for _ in range(n_rows)]
         assert self.env is not None, (
             "ContextHerReplayBuffer needs its VecEnv to compute rewards of relabelled transitions; "
             "call buffer.set_env(env) after loading it."
@@ -405,10 +349,6 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         achieved = next_obs["achieved_goal"][rows]
         rewards = self.env.env_method("compute_reward", achieved, next_goal, infos, indices=[0])[0]
         return np.asarray(rewards, dtype=np.float32)
-
-    # ------------------------------------------------------------------ relabelling
-    def _has_rule(self) -> bool:
-        return self.relabel_goal is not None or self._env_has_relabel()
 
     def _env_has_relabel(self) -> bool:
         # Asked once per env: has_attr walks the wrappers of a VecEnv.
@@ -426,9 +366,8 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         """
         Goals (batch, G) or windows (batch, K+1, G) relabelled towards ``new_target`` (batch, A).
 
-        The rule is the buffer's ``relabel_goal``, else the env's ``relabel_goal`` method, else the new
-        target itself in every step (goals that are points). Rules get whole windows, so a compound goal
-        can keep what differs from step to step (the obstacle tasks keep each step's offsets).
+        Rules get whole windows, so a compound goal can keep what differs from step to step (the
+        obstacle tasks keep each step's offsets); with no rule, the new target fills every step.
         """
         if self.relabel_goal is not None:
             if self._relabel_fn is None:
@@ -459,7 +398,6 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         # next_observations[t] holds the achieved goal of step t+1
         return self.next_observations["achieved_goal"][batch_indices, env_indices]
 
-    # ------------------------------------------------------------------ pickling
     def __getstate__(self) -> dict[str, Any]:
         state = super().__getstate__()
         state["_relabel_fn"] = None  # resolved again from relabel_goal after loading
@@ -479,14 +417,10 @@ def _stored_bytes(space: spaces.Dict, rows: int) -> int:
 
 def check_replay_buffer_class(buffer_class: type | None, observation_space: spaces.Space) -> None:
     """
-    Raise a ValueError that says what to change if a plain HER buffer is given windowed observations.
+    Raise a ValueError that says what to change if a plain HER buffer class is given windowed observations.
 
-    SB3's HerReplayBuffer relabels ``desired_goal`` with a single achieved goal, which cannot fill a
-    window: left alone, the mismatch surfaces at the first gradient step as a torch shape error deep
-    inside ``HerReplayBuffer.sample``.
-
-    :param buffer_class: The algorithm's ``replay_buffer_class`` (None: SB3 picks a non-HER buffer).
-    :param observation_space: The algorithm's observation space.
+    SB3's HerReplayBuffer puts a single achieved goal in ``desired_goal``, which cannot fill a window:
+    left alone, that surfaces at the first gradient step as a torch shape error.
     """
     if (
         isinstance(buffer_class, type)
@@ -504,11 +438,10 @@ def check_replay_buffer(model: Any) -> None:
     """
     Check a built algorithm's buffer against its observations, before it trains.
 
-    A plain HER buffer on windows is refused (:func:`check_replay_buffer_class`). SB3's DictReplayBuffer,
-    which an off-policy algorithm picks when ``replay_buffer_class`` is None, works on windows but stores
-    every one whole and relabels nothing: a warning gives its memory against ContextHerReplayBuffer's.
-    CONTHER calls this in ``learn``; for SB3's algorithms, whose policy is built with no look at the
-    buffer, ``EpochEvalCallback`` and the RL Zoo plugin call it when training starts.
+    A plain HER buffer on windows is refused (:func:`check_replay_buffer_class`); SB3's default
+    DictReplayBuffer, which stores every window whole and relabels nothing, gets a warning with its
+    memory against ContextHerReplayBuffer's. ``CONTHER.learn``, ``EpochEvalCallback`` and the RL Zoo
+    plugin call it when training starts.
     """
     buffer, space = getattr(model, "replay_buffer", None), model.observation_space
     if buffer is None or window_len_of(space) is None:

@@ -1,9 +1,11 @@
 """
 Transformer layers for CONTHER: TrXL-I blocks (optionally GTrXL-gated) over a context window.
 
-One implementation serves every encoder: each layer holds ``n_stack`` independent copies of its
-parameters on a leading axis, the actor's encoder being a stack of one and the critics' encoders one
-stack of ``n_critics``, evaluated together by one batched matmul per layer.
+Every layer holds ``n_stack`` independent copies of its parameters on a leading axis, and its
+activations carry the same axis, (n_stack, ...): the actor's encoder is a stack of one, the critics'
+one stack of ``n_critics``, evaluated together by one batched matmul per layer. The number of copies
+is read from the parameters at each call, so a slice of every parameter
+(``torch.func.functional_call`` with ``p[:1]``) evaluates a subset of the copies.
 """
 
 from __future__ import annotations
@@ -26,12 +28,7 @@ from sb3_conther.core.wrappers import check_goal_space, window_len_of
 @dataclass(frozen=True)
 class TransformerSettings:
     """
-    The context Transformer's settings, declared once for every module that reads them.
-
-    ``TrXLIBlock``, ``TrXLIEncoder``, ``ContextTransformerExtractor``, the
-    critics and the policies all take this object; the policies build it from their flat keyword
-    arguments (``policy_kwargs=dict(d_model=64, concat_last_step=False)``, as RL Zoo's YAML writes them),
-    so that a setting has one name, one default and one check.
+    The context Transformer's settings: one name, one default and one check for every module that reads them.
 
     :param d_model: Width of the residual stream (token embedding size).
     :param n_heads: Number of attention heads; must divide ``d_model``.
@@ -39,8 +36,7 @@ class TransformerSettings:
     :param ff_dim: Hidden width of each block's feed-forward sub-layer.
     :param gated: Use GTrXL's GRU gates instead of TrXL-I's residual adds.
     :param gate_bias: Initial update-gate bias of the GRU gates (GTrXL uses 2).
-    :param concat_last_step: Append the raw last-step (observation, desired_goal) token to the encoding
-        (CONTHER-v1; False is v0). Read by the extractor and the critics, not by the encoder.
+    :param concat_last_step: Append the raw last-step token to the encoding (CONTHER-v1; False is v0).
     """
 
     d_model: int = 64
@@ -64,13 +60,7 @@ class TransformerSettings:
 
     @classmethod
     def from_kwargs(cls, kwargs: dict[str, Any], what: str) -> TransformerSettings:
-        """
-        The settings named in ``kwargs`` (the others at their defaults), with unknown names refused.
-
-        :param kwargs: Setting name to value, typically a policy's extra keyword arguments.
-        :param what: The receiver, named in the error message.
-        :return: The settings.
-        """
+        """The settings named in ``kwargs``, the others at their defaults; a TypeError naming ``what`` for unknown names."""
         names = [field.name for field in dataclasses.fields(cls)]
         unknown = sorted(set(kwargs) - set(names))
         if unknown:
@@ -86,18 +76,7 @@ class TransformerSettings:
 
 
 def one_query_attention(q: th.Tensor, k: th.Tensor, v: th.Tensor, n_heads: int) -> th.Tensor:
-    """
-    Multi-head scaled dot-product attention of one query over ``length`` keys, any leading dimensions.
-
-    Per-head dot products by broadcasting, not (1 x head_dim) @ (head_dim x length) batched matmuls:
-    for one query the products are too small for a matmul kernel to pay off.
-
-    :param q: Queries, shape (..., 1, d_model).
-    :param k: Keys, shape (..., length, d_model).
-    :param v: Values, shape (..., length, d_model).
-    :param n_heads: Number of heads; divides d_model.
-    :return: Shape (..., 1, d_model).
-    """
+    """Multi-head attention of one query (..., 1, d_model) over (..., length, d_model), by broadcasting (no matmul)."""
     head_dim = q.shape[-1] // n_heads
     heads = (n_heads, head_dim)
     scores = (q * k).unflatten(-1, heads).sum(-1) * head_dim**-0.5  # (..., length, n_heads)
@@ -109,25 +88,18 @@ def last_token_attention(h: th.Tensor, weight: th.Tensor, bias: th.Tensor, n_hea
     """
     Multi-head attention of the last token over all tokens, for ``n_stack`` stacked blocks at once.
 
-    Mathematically ``attention(q, k, v)`` with ``q, k, v`` the fused projection ``h @ weight.T + bias``
-    (q of the last token only), computed without projecting every token's key and value: per head h,
+    ``attention(q, k, v)`` with ``q, k, v = h @ weight.T + bias`` (q of the last token only), without
+    projecting every token's key and value: per head h,
 
     - ``q_h . (W_k,h x + b_k,h) = (W_k,h^T q_h) . x + q_h . b_k,h``: the query is pulled back through
-      the key projection once, then meets the raw tokens; the second term is the same for every token,
-      so the softmax drops it and it is not computed (the key bias's gradient is exactly zero, as it
-      is mathematically in any attention);
-    - ``sum_l w_l (W_v,h x_l + b_v,h) = W_v,h (sum_l w_l x_l) + b_v,h`` (the weights sum to one): the
-      tokens are averaged first, and the average alone is projected.
+      the key projection once; the second term is the same for every token, so the softmax drops it
+      (the key bias's gradient is exactly zero, as in any attention);
+    - ``sum_l w_l (W_v,h x_l + b_v,h) = W_v,h (sum_l w_l x_l) + b_v,h``: the tokens are averaged
+      first, and the average alone is projected.
 
-    Each key and value projection of ``length`` tokens (2 x length x d_model^2 multiply-adds per
-    sample) becomes one pull-back and one projection (2 x d_model^2), and no (batch, length, 2 d_model)
-    key-value tensor is formed: the same parameters, outputs and gradients, to float rounding.
-
-    :param h: Normalised tokens, shape (n_stack, batch, length, d_model).
-    :param weight: Fused Q, K, V projection weights, shape (n_stack, 3 d_model, d_model).
-    :param bias: Fused Q, K, V biases, shape (n_stack, 3 d_model).
-    :param n_heads: Number of heads; divides d_model.
-    :return: The attention output of the last token, shape (n_stack, batch, 1, d_model).
+    That is 2 x d_model^2 multiply-adds per sample instead of 2 x length x d_model^2, for the same
+    outputs and gradients to float rounding. ``h`` is (n_stack, batch, length, d_model), ``weight``
+    (n_stack, 3 d_model, d_model) and ``bias`` (n_stack, 3 d_model); the output is (n_stack, batch, 1, d_model).
     """
     n_stack, batch, length, d_model = h.shape
     head_dim = d_model // n_heads
@@ -150,42 +122,22 @@ def last_token_attention(h: th.Tensor, weight: th.Tensor, bias: th.Tensor, n_hea
     return (values + b_v.unsqueeze(1)).unsqueeze(2)
 
 
-# Stacked layers: n_stack independent copies of a layer, weights stacked on a leading axis and
-# activations carrying the same axis, (n_stack, ...). The critics are one stack of n_critics copies,
-# evaluated by one batched matmul per layer; the actor's encoder is a stack of one. The number of
-# copies is read from the parameters' shape at each call, so a slice of every parameter
-# (torch.func.functional_call with ``p[:1]``) evaluates a subset of the copies.
-
-
 def stacked_linear(x: th.Tensor, weight: th.Tensor, bias: th.Tensor | None = None) -> th.Tensor:
     """
-    ``n`` independent affine maps in one batched matmul: ``out[j] = x[j] @ weight[j].T + bias[j]``.
+    ``out[j] = x[j] @ weight[j].T + bias[j]`` in one batched matmul.
 
     :param x: Inputs, shape (n, ..., in_features); a stride-0 ``expand`` of one shared input is fine.
     :param weight: Stacked weights, shape (n, out_features, in_features).
     :param bias: Stacked biases, shape (n, out_features), or None.
-    :return: Shape (n, ..., out_features).
     """
-    transposed = weight.transpose(1, 2)
-    if x.dim() == 3:  # the common case, without the reshapes (fewer operator calls)
-        return th.bmm(x, transposed) if bias is None else th.baddbmm(bias.unsqueeze(1), x, transposed)
-    rows = x.reshape(x.shape[0], -1, x.shape[-1])
+    transposed, flat = weight.transpose(1, 2), x.dim() == 3  # flat, the common case: no reshapes
+    rows = x if flat else x.reshape(x.shape[0], -1, x.shape[-1])
     out = th.bmm(rows, transposed) if bias is None else th.baddbmm(bias.unsqueeze(1), rows, transposed)
-    return out.view(*x.shape[:-1], weight.shape[1])
+    return out if flat else out.view(*x.shape[:-1], weight.shape[1])
 
 
 class StackedLinear(nn.Module):
-    """
-    ``n_stack`` independent ``nn.Linear(in_features, out_features)`` with weights of shape (n_stack, out, in).
-
-    Each copy is initialised as ``nn.Linear`` initialises itself (uniform in +-1/sqrt(in_features) for
-    weight and bias), from its own draws: a stack of one draws what ``nn.Linear`` draws.
-
-    :param n_stack: Number of copies.
-    :param in_features: Input size of each copy.
-    :param out_features: Output size of each copy.
-    :param bias: Whether each copy has a bias.
-    """
+    """``n_stack`` independent ``nn.Linear``, weights (n_stack, out, in); a stack of one draws what ``nn.Linear`` draws."""
 
     def __init__(self, n_stack: int, in_features: int, out_features: int, bias: bool = True) -> None:
         super().__init__()
@@ -204,30 +156,15 @@ class StackedLinear(nn.Module):
                 nn.init.uniform_(self.bias[j], -bound, bound)
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        """
-        A stack of one (the actor's encoder, or one critic selected) is evaluated by ``F.linear`` on
-        its only copy: the kernel, and so the float results, of a plain ``nn.Linear`` on every machine.
-
-        :param x: Shape (n_stack, ..., in_features).
-        :return: Shape (n_stack, ..., out_features).
-        """
         weight, bias = self.weight, self.bias
+        # A stack of one goes through F.linear: the kernel, so the float results, of a plain nn.Linear.
         if weight.shape[0] == 1:  # squeeze rather than [0]: its backward is a view too, not a copy
             return F.linear(x.squeeze(0), weight.squeeze(0), None if bias is None else bias.squeeze(0)).unsqueeze(0)
         return stacked_linear(x, weight, bias)
 
 
 class StackedLayerNorm(nn.Module):
-    """
-    ``n_stack`` independent ``nn.LayerNorm(d_model)``, weights of shape (n_stack, d_model).
-
-    Evaluated copy by copy, through ``F.layer_norm`` with its affine map fused, rather than one
-    normalisation of the whole stack followed by a broadcast affine map: one fused kernel per copy.
-
-    :param n_stack: Number of copies.
-    :param d_model: Normalised size (the last dimension).
-    :param eps: Added to the variance, as in ``nn.LayerNorm``.
-    """
+    """``n_stack`` independent ``nn.LayerNorm(d_model, eps)``, each through ``F.layer_norm`` with its fused affine map."""
 
     def __init__(self, n_stack: int, d_model: int, eps: float = 1e-5) -> None:
         super().__init__()
@@ -237,10 +174,6 @@ class StackedLayerNorm(nn.Module):
         self.bias = nn.Parameter(th.zeros(n_stack, d_model))
 
     def forward(self, x: th.Tensor) -> th.Tensor:
-        """
-        :param x: Shape (n_stack, ..., d_model).
-        :return: The same shape.
-        """
         if self.weight.shape[0] == 1:  # a stack of one: views, without the copies of unbind and stack
             return F.layer_norm(x.squeeze(0), (self.d_model,), self.weight.squeeze(0), self.bias.squeeze(0), self.eps)[None]
         rows = zip(x.unbind(0), self.weight.unbind(0), self.bias.unbind(0), strict=True)
@@ -251,12 +184,12 @@ class GRUGate(nn.Module):
     """
     GRU-type gate of GTrXL (Parisotto et al. 2020, eq. 4), used in place of the residual add; ``n_stack`` copies.
 
-    ``g(x, y)`` mixes the residual stream ``x`` with the sub-layer output ``y``. The update gate is
-    shifted by ``-gate_bias`` so that at initialisation ``g(x, y)`` is close to ``x`` (an identity map).
+    ``g(x, y)`` mixes the residual stream ``x`` with the sub-layer output ``y``; the update gate is
+    shifted by ``-gate_bias``, so that ``g(x, y)`` starts close to ``x``.
 
     :param d_model: Width of the residual stream.
     :param gate_bias: Initial value of the (learned) update-gate bias b_g; the paper recommends 2.
-    :param n_stack: Number of independent copies (the leading axis of parameters and activations).
+    :param n_stack: Number of independent copies.
     """
 
     def __init__(self, d_model: int, gate_bias: float = 2.0, n_stack: int = 1) -> None:
@@ -268,11 +201,6 @@ class GRUGate(nn.Module):
         self.gate_bias = nn.Parameter(th.full((n_stack, d_model), float(gate_bias)))
 
     def forward(self, x: th.Tensor, y: th.Tensor) -> th.Tensor:
-        """
-        :param x: The residual stream, shape (n_stack, ..., d_model).
-        :param y: The sub-layer output, the same shape.
-        :return: The gated stream, the same shape.
-        """
         wr_y, wz_y, wg_y = self.w_y(y).chunk(3, dim=-1)
         ur_x, uz_x = self.u_rz(x).chunk(2, dim=-1)
         reset = th.sigmoid(wr_y + ur_x)
@@ -286,13 +214,11 @@ class TrXLIBlock(nn.Module):
     """
     One TrXL-I block (Parisotto et al. 2020, "identity map reordering"), in ``n_stack`` independent copies.
 
-    LayerNorm sits on each sub-layer's input only and a ReLU on each sub-layer's output, before the
-    residual add: ``x = x + relu(MHA(LN(x)))``, then ``x = x + relu(FF(LN(x)))``. With ``gated=True``
-    the two adds become GTrXL's GRU gates. No dropout: TD3's target networks run in eval mode and the
-    online ones in train mode, so dropout would make them disagree.
+    ``x = x + relu(MHA(LN(x)))``, then ``x = x + relu(FF(LN(x)))``; with ``gated=True`` the two adds
+    become GTrXL's GRU gates. No dropout: TD3's targets run in eval mode, the online networks in train mode.
 
-    :param settings: Sizes and gating (``d_model``, ``n_heads``, ``ff_dim``, ``gated``, ``gate_bias``).
-    :param n_stack: Number of independent copies (the leading axis of parameters and activations).
+    :param settings: Sizes and gating.
+    :param n_stack: Number of independent copies.
     """
 
     def __init__(self, settings: TransformerSettings, n_stack: int = 1) -> None:
@@ -313,17 +239,14 @@ class TrXLIBlock(nn.Module):
         if q.shape[-2] == 1:
             return one_query_attention(q, k, v, self.n_heads)
         shape = q.shape
-        # (n_stack * batch, n_heads, length, head_dim): the copies are independent, like samples.
+        # (n_stack * batch, n_heads, length, head_dim): the copies are independent, like samples
         q, k, v = (t.flatten(0, 1).unflatten(-1, (self.n_heads, -1)).transpose(1, 2) for t in (q, k, v))
         return F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(shape)
 
     def forward(self, x: th.Tensor, last_only: bool = False) -> th.Tensor:
         """
-        :param x: Tokens, shape (n_stack, batch, length, d_model).
-        :param last_only: Return the last token only, shape (n_stack, batch, 1, d_model). Keys and values
-            still come from every token, so the result equals ``forward(x)[:, :, -1:]``, but queries, the
-            output projection and the feed-forward run on one token instead of ``length``.
-        :return: The transformed tokens.
+        Tokens (n_stack, batch, length, d_model) in and out; ``last_only`` returns ``forward(x)[:, :, -1:]``,
+        its queries, output projection and feed-forward computed for that token alone.
         """
         h = self.norm_attn(x)
         if last_only:
@@ -339,18 +262,16 @@ class TrXLIBlock(nn.Module):
 
 class TrXLIEncoder(nn.Module):
     """
-    Token projection, learned positional embeddings and TrXL-I blocks, in ``n_stack`` independent copies
-    reading the same tokens; reads the last token.
+    Token projection, learned positional embeddings and TrXL-I blocks, in ``n_stack`` independent copies.
 
-    The actor's encoder is a stack of one, the critics' one stack of ``n_critics``. Only the last token
-    is read, so the last block runs in its ``last_only`` mode: same output as the full stack, a
-    fraction of the cost. A state dict of one encoder without the stack axis (the actor's, saved by
-    sb3_conther 0.3.0 and older) loads into a stack of one (``sb3_conther.legacy.add_stack_axis``).
+    Only the last token is read, so the last block runs in its ``last_only`` mode. A state dict without
+    the stack axis (the actor's, saved by sb3_conther 0.3.0 and older) loads into a stack of one
+    (``sb3_conther.legacy.add_stack_axis``).
 
-    :param token_dim: Size of one input token (one step of the window).
+    :param token_dim: Size of one token (one step of the window).
     :param window_len: Number of tokens (K+1).
-    :param settings: Sizes, depth (``n_layers`` blocks) and gating; ``concat_last_step`` is not read here.
-    :param n_stack: Number of independent copies (the leading axis of every parameter).
+    :param settings: Sizes, depth and gating.
+    :param n_stack: Number of independent copies.
     """
 
     def __init__(self, token_dim: int, window_len: int, settings: TransformerSettings | None = None, n_stack: int = 1) -> None:
@@ -367,28 +288,16 @@ class TrXLIEncoder(nn.Module):
         self.register_load_state_dict_pre_hook(legacy.add_stack_axis)
 
     def forward(self, tokens: th.Tensor) -> th.Tensor:
-        """
-        :param tokens: Shape (batch, window_len, token_dim), oldest step first, shared by the copies.
-        :return: Each copy's encoding of the last token, shape (n_stack, batch, d_model).
-        """
+        """Each copy's encoding (n_stack, batch, d_model) of the last of ``tokens`` (batch, window_len, token_dim)."""
         n_stack = self.pos_embedding.shape[0]
         x = self.token_proj(tokens.unsqueeze(0).expand(n_stack, *tokens.shape)) + self.pos_embedding.unsqueeze(1)
-        last = len(self.blocks) - 1
-        for index, block in enumerate(self.blocks):
-            x = block(x, last_only=index == last)
+        for index, block in enumerate(self.blocks, start=1 - len(self.blocks)):
+            x = block(x, last_only=index == 0)
         return x[:, :, -1]
 
 
 def window_shape(observation_space: spaces.Space, what: str = "ContextTransformerExtractor") -> tuple[int, int, int]:
-    """
-    Read (window_len, obs_dim, goal_dim) from a goal-env Dict space, windowed or not.
-
-    A space without a window (``observation`` of shape (obs_dim,)) is a window of one.
-
-    :param observation_space: Dict space with ``observation``, ``achieved_goal``, ``desired_goal``.
-    :param what: Name used in error messages.
-    :return: The window length K+1, the observation size and the goal size.
-    """
+    """(window_len, obs_dim, goal_dim) of a goal-env Dict space; one without a window is a window of one."""
     space = check_goal_space(observation_space, what=f"{what}'s observation space")
     obs_space, goal_space = space.spaces["observation"], space.spaces["desired_goal"]
     if not isinstance(obs_space, spaces.Box) or not isinstance(goal_space, spaces.Box):
@@ -410,15 +319,7 @@ def window_shape(observation_space: spaces.Space, what: str = "ContextTransforme
 
 
 def goal_tokens(observations: dict[str, th.Tensor]) -> th.Tensor:
-    """
-    The per-step tokens ``cat(observation, desired_goal)`` of a batch of goal-env observations.
-
-    The observation is the env's, followed by the previous action when the window was built with
-    ``ContextWindowWrapper(past_actions=True)``; ``achieved_goal`` is not read.
-
-    :param observations: Preprocessed Dict observation, batched, windowed (batch, K+1, dim) or not (batch, dim).
-    :return: Tokens of shape (batch, window_len, obs_dim + goal_dim); a window of one without a window.
-    """
+    """The tokens ``cat(observation, desired_goal)``, (batch, window_len, token_dim), of a batch, windowed or not."""
     tokens = th.cat([observations["observation"], observations["desired_goal"]], dim=-1)
     return tokens.unsqueeze(1) if tokens.dim() == 2 else tokens
 
@@ -427,17 +328,14 @@ class ContextTransformerExtractor(BaseFeaturesExtractor):
     """
     Context Transformer features extractor (CONTHER, section II-C).
 
-    Tokens are the per-step concatenation (observation, desired_goal) of the window, the observation
-    ending with the previous action under ``ContextWindowWrapper(past_actions=True)``;
-    ``achieved_goal`` is not read. The output is the TrXL-I encoding of the last token (a
-    ``TrXLIEncoder`` stack of one), followed, when ``concat_last_step`` is True (CONTHER-v1), by the
-    raw last-step token (that step's observation, previous action included, and desired goal).
+    The tokens are the window's steps ``cat(observation, desired_goal)`` (``achieved_goal`` is not
+    read); the output is the TrXL-I encoding of the last token, followed, with ``concat_last_step``
+    (CONTHER-v1), by the raw last-step token.
 
     Paper: https://arxiv.org/abs/2503.15895
 
-    :param observation_space: Goal-env Dict space; windowed by ``ContextWindowWrapper`` or not
-        (a window of one).
-    :param settings: The transformer's settings (sizes, gating, ``concat_last_step`` for v1).
+    :param observation_space: Goal-env Dict space, windowed by ``ContextWindowWrapper`` or not (a window of one).
+    :param settings: The transformer's settings.
     """
 
     def __init__(self, observation_space: spaces.Dict, settings: TransformerSettings | None = None) -> None:

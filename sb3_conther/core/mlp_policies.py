@@ -1,33 +1,26 @@
 """
 MLP policies over a goal Dict, plain or windowed, with an optional LayerNorm after each hidden layer.
 
-``"ContextMlpPolicy"`` (TD3, DDPG, CONTHER, SAC, TQC once ``sb3_conther`` is imported) is the upstream
-``MultiInputPolicy`` of each algorithm: SB3's ``CombinedExtractor`` flattens every key of the
-observation and concatenates them, and MLP heads read the result. On a plain goal Dict that is SB3's
-network, parameter for parameter. On a ``ContextWindowWrapper`` space it is frame stacking: the
-(K+1, dim) windows of ``observation`` and ``desired_goal`` are flattened into one vector, with the
-current ``achieved_goal``; ``ContextHerReplayBuffer`` keeps every goal of the window consistent.
-
-``layer_norm=True`` puts a ``LayerNorm`` after every hidden linear layer, before its activation, in
-the actor and in every critic, as the LayerNorm critics and actors of RLPD (Ball et al. 2023), DroQ
-(Hiraoka et al. 2022) and BRO (Nauman et al. 2024) do. The layers are the ones the upstream policy
-built (same initial weights from the same seed); the norms are inserted between them, where SB3's
-``create_mlp(..., post_linear_modules=[nn.LayerNorm])`` would put them.
+``"ContextMlpPolicy"`` is each algorithm's upstream ``MultiInputPolicy``, whose ``CombinedExtractor``
+flattens every key: SB3's network on a plain goal Dict, frame stacking on a ``ContextWindowWrapper`` space.
+``layer_norm=True`` puts a ``LayerNorm`` after every hidden linear layer of the actor and the critics, as
+RLPD (Ball et al. 2023), DroQ (Hiraoka et al. 2022) and BRO (Nauman et al. 2024) do, between the layers
+the upstream policy built (same initial weights), where ``create_mlp(..., post_linear_modules=[nn.LayerNorm])``
+would put them.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from sb3_contrib import TQC
 from sb3_contrib.tqc.policies import MultiInputPolicy as TQCMultiInputPolicy
-from stable_baselines3 import DDPG, SAC, TD3
 from stable_baselines3.common.policies import BaseModel, BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.sac.policies import MultiInputPolicy as SACMultiInputPolicy
 from stable_baselines3.td3.policies import MultiInputPolicy as TD3MultiInputPolicy
 from torch import nn
 
+from sb3_conther.core.policies import register_aliases
 from sb3_conther.core.wrappers import check_goal_space
 
 MLP_POLICY_ALIAS = "ContextMlpPolicy"
@@ -35,13 +28,11 @@ MLP_POLICY_ALIAS = "ContextMlpPolicy"
 
 def with_layer_norm(mlp: nn.Sequential, output_layer: bool = True) -> nn.Sequential:
     """
-    The layers of ``mlp`` with a ``LayerNorm`` after each hidden ``nn.Linear`` (before what follows it).
+    A new ``nn.Sequential`` of the same layers, with a ``LayerNorm`` after each hidden ``nn.Linear``.
 
     :param mlp: A stack of layers as SB3's ``create_mlp`` builds them.
-    :param output_layer: Whether the last linear layer is an output layer, which gets no norm (a
-        head with an output size); False for a trunk whose every linear layer is hidden (SAC's
-        ``latent_pi``).
-    :return: A new ``nn.Sequential`` holding the same layer objects and the norms.
+    :param output_layer: Whether the last linear layer is an output layer (no norm); False for a trunk
+        whose linear layers are all hidden (SAC's ``latent_pi``).
     """
     layers = list(mlp)
     linear = [i for i, layer in enumerate(layers) if isinstance(layer, nn.Linear)]
@@ -55,24 +46,11 @@ def with_layer_norm(mlp: nn.Sequential, output_layer: bool = True) -> nn.Sequent
     return nn.Sequential(*stacked)
 
 
-def _normalize_critic(critic: BaseModel) -> None:
-    """LayerNorm in each of a critic's Q-networks (SB3's ``ContinuousCritic``, sb3-contrib's TQC ``Critic``)."""
-    networks: list[nn.Module] = critic.q_networks  # type: ignore[assignment]
-    for j, q_net in enumerate(networks):
-        assert isinstance(q_net, nn.Sequential)
-        normalized = with_layer_norm(q_net)
-        # Same name, same place in the module order: only the norms' entries are new in the state dict.
-        critic.add_module(f"qf{j}", normalized)
-        networks[j] = normalized
-
-
 class MlpPolicyMixin(BasePolicy):
     """
-    What ``ContextMlpPolicy`` adds to an upstream ``MultiInputPolicy``: the checks and ``layer_norm``.
+    What ``ContextMlpPolicy`` adds to an upstream ``MultiInputPolicy`` (placed before it in the bases).
 
-    Placed before the upstream policy in the bases. ``_actor_trunk`` names the actor's stack of
-    layers that the norms go into, and ``_actor_trunk_has_output`` whether its last linear layer is
-    the output (TD3's ``mu``) or hidden (SAC's ``latent_pi``, followed by separate output layers).
+    ``_actor_trunk``: the actor's layers that get norms; ``_actor_trunk_has_output``: TD3's ``mu``, not SAC's ``latent_pi``.
     """
 
     layer_norm: bool
@@ -80,15 +58,11 @@ class MlpPolicyMixin(BasePolicy):
     _actor_trunk_has_output = True
 
     def __init__(self, observation_space: Any, action_space: Any, lr_schedule: Any, layer_norm: bool = False, **kwargs: Any):
-        self._mlp_arguments(observation_space, layer_norm)
-        super().__init__(observation_space, action_space, lr_schedule, **kwargs)  # type: ignore[call-arg]
-
-    def _mlp_arguments(self, observation_space: Any, layer_norm: bool) -> None:
-        """Check the space, and record ``layer_norm`` (before ``nn.Module.__init__``)."""
         check_goal_space(observation_space, what=f"{type(self).__name__}'s observation space")
         if not isinstance(layer_norm, bool):
             raise TypeError(f"layer_norm is True or False (LayerNorm after each hidden layer or not), got {layer_norm!r}.")
-        self.layer_norm = layer_norm
+        self.layer_norm = layer_norm  # before nn.Module.__init__: a plain attribute
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)  # type: ignore[call-arg]
 
     def make_actor(self, features_extractor: BaseFeaturesExtractor | None = None) -> Any:
         actor = super().make_actor(features_extractor)  # type: ignore[misc]
@@ -98,9 +72,14 @@ class MlpPolicyMixin(BasePolicy):
         return actor
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> Any:
-        critic = super().make_critic(features_extractor)  # type: ignore[misc]
-        if self.layer_norm:
-            _normalize_critic(critic)
+        critic: BaseModel = super().make_critic(features_extractor)  # type: ignore[misc]
+        if self.layer_norm:  # SB3's ContinuousCritic and sb3-contrib's TQC Critic both hold q_networks
+            networks: list[nn.Module] = critic.q_networks  # type: ignore[assignment]
+            for j, q_net in enumerate(networks):
+                assert isinstance(q_net, nn.Sequential)
+                networks[j] = with_layer_norm(q_net)
+                # Same name, same place in the module order: only the norms' entries are new in the state dict.
+                critic.add_module(f"qf{j}", networks[j])
         return critic
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
@@ -122,30 +101,14 @@ class MlpTD3Policy(MlpPolicyMixin, TD3MultiInputPolicy):
 
 
 class MlpSACPolicy(MlpPolicyMixin, SACMultiInputPolicy):
-    """
-    ``"ContextMlpPolicy"`` for SAC: SB3's SAC ``MultiInputPolicy`` on a plain or windowed goal Dict.
-
-    :param observation_space: Goal-env Dict space (from ``ContextWindowWrapper`` or not).
-    :param action_space: Action space.
-    :param lr_schedule: Learning rate schedule.
-    :param layer_norm: A LayerNorm after each hidden layer of the actor's trunk and of every critic.
-    :param kwargs: SB3's SAC ``MultiInputPolicy`` arguments.
-    """
+    """``"ContextMlpPolicy"`` for SAC: SB3's SAC ``MultiInputPolicy``, with ``MlpTD3Policy``'s arguments."""
 
     _actor_trunk = "latent_pi"
     _actor_trunk_has_output = False
 
 
 class MlpTQCPolicy(MlpPolicyMixin, TQCMultiInputPolicy):
-    """
-    ``"ContextMlpPolicy"`` for TQC: sb3-contrib's TQC ``MultiInputPolicy`` on a plain or windowed goal Dict.
-
-    :param observation_space: Goal-env Dict space (from ``ContextWindowWrapper`` or not).
-    :param action_space: Action space.
-    :param lr_schedule: Learning rate schedule.
-    :param layer_norm: A LayerNorm after each hidden layer of the actor's trunk and of every quantile critic.
-    :param kwargs: sb3-contrib's TQC ``MultiInputPolicy`` arguments.
-    """
+    """``"ContextMlpPolicy"`` for TQC: sb3-contrib's TQC ``MultiInputPolicy``, with ``MlpTD3Policy``'s arguments."""
 
     _actor_trunk = "latent_pi"
     _actor_trunk_has_output = False
@@ -153,7 +116,4 @@ class MlpTQCPolicy(MlpPolicyMixin, TQCMultiInputPolicy):
 
 def register_mlp_policy_aliases() -> None:
     """Make ``"ContextMlpPolicy"`` name these policies on SB3's TD3, DDPG and SAC and sb3-contrib's TQC."""
-    for algo in (TD3, DDPG):
-        algo.policy_aliases[MLP_POLICY_ALIAS] = MlpTD3Policy
-    SAC.policy_aliases[MLP_POLICY_ALIAS] = MlpSACPolicy
-    TQC.policy_aliases[MLP_POLICY_ALIAS] = MlpTQCPolicy
+    register_aliases(MLP_POLICY_ALIAS, MlpTD3Policy, MlpSACPolicy, MlpTQCPolicy)

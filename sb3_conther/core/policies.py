@@ -1,10 +1,7 @@
 """
-Context Transformer policies: an actor and critics that each read the context window through TrXL-I.
-
-The parts that do not depend on the algorithm live here once: ``ContextCritic`` (one encoder per
-Q-network, TD3/SAC's twin Q-values or TQC's quantiles, evaluated as one stack) and
-``ContextPolicyMixin`` (settings, checks, critic construction, saving). ``TransformerTD3Policy`` is the
-TD3 / CONTHER policy, ``TransformerSACPolicy`` and ``TransformerTQCPolicy`` SAC's and TQC's.
+Context Transformer policies for TD3 / CONTHER, SAC and TQC: an actor and critics that each read the
+context window through TrXL-I. ``ContextCritic`` and ``ContextPolicyMixin`` hold all that the
+algorithms share.
 """
 
 from __future__ import annotations
@@ -45,14 +42,11 @@ def actor_reads(actions: th.Tensor) -> bool:
     """
     Whether a critic ``forward`` on ``actions`` is an actor loss's: the actions carry a gradient.
 
-    SAC's and sb3-contrib TQC's ``train`` read the critic through ``forward`` with the actor's actions
-    and step only the actor's optimizer on that loss; the critic's parameter gradients it computes
-    are zeroed before the next critic step. Those of the heads cost little, but an encoder's are a
-    whole transformer backward, so the critics encode such a batch under ``no_grad``. The values and
-    the actor's gradient are the same: the features enter the heads the same way, and the actions
-    join after the encoder. The critic loss (buffer actions) and the targets (``no_grad``) are not
-    affected. Set ``ContextCritic.detach_encoders_for_actor = False`` for gradients of the encoders
-    from such a loss.
+    SAC's and TQC's ``train`` read the critic through ``forward`` with the actor's actions and step
+    only the actor on that loss, so the critic's gradients would be discarded; an encoder's are a whole
+    transformer backward, so the critics encode such a batch under ``no_grad``. The values and the
+    actor's gradient are the same, since the actions join after the encoder. Set
+    ``ContextCritic.detach_encoders_for_actor = False`` for the encoders' gradients from such a loss.
     """
     return actions.requires_grad
 
@@ -70,43 +64,27 @@ class ContextCritic(BaseModel):
     """
     Critics with one context encoder per Q-network (CONTHER, section II-C), for TD3, SAC and TQC.
 
-    Q_j reads the window through its own encoder and its own head. The action joins after the
-    encoder, at the head's input: ``Q_j(s, a) = head_j(cat(encoder_j(s), a))``, so the actor's
-    gradient reaches ``a`` even when the encoders run under ``no_grad`` (``q1_forward``,
-    ``all_q_forward``).
+    ``Q_j(s, a) = head_j(cat(encoder_j(s), a))``: the action joins after the encoder, so the actor's
+    gradient reaches ``a`` even when the encoders run under ``no_grad``. Q_j's parameters are row j of
+    stacked tensors (``encoders.*``, a ``TrXLIEncoder`` of ``n_stack=n_critics``, and ``q_heads.*``),
+    one batched matmul per layer for all critics. Each row is drawn as a separate network draws it
+    (one extractor and one ``create_mlp`` head per critic, then stacked), so a seed gives the critics
+    of sb3_conther 0.2.0's one module per critic, whose state dicts and optimizer states load here.
 
-    The critics are independent but evaluated together: Q_j's parameters are row j of stacked
-    tensors (``encoders.*``, one ``TrXLIEncoder`` of ``n_stack=n_critics``, and ``q_heads.*``, each of
-    shape (n_critics, ...)), one batched matmul per layer for all of them. Each row is initialised by
-    the draws a separate network makes: the policy builds one ``ContextTransformerExtractor`` per
-    critic, the heads are built one per critic by SB3's ``create_mlp``, and both are then stacked, so
-    the same seed gives the same critics as sb3_conther 0.2.0's one module per critic, whose state
-    dicts and optimizer states load here (``sb3_conther.legacy``).
+    The actor-loss passes (``all_q_forward``, ``q1_forward``) read the critic's parameters detached,
+    and the first head layer is split by input columns, so that no gradient the loss discards is computed.
+    With ``n_quantiles=None`` this is SB3's ``ContinuousCritic`` interface (TD3, SAC: a tuple of
+    (batch, 1) tensors), with ``n_quantiles=N`` sb3-contrib TQC's ``Critic`` (one (batch, n_critics, N)
+    tensor, and ``quantiles_total``). It subclasses neither, whose one shared extractor it would have
+    to delete again; like TQC's ``Critic(BaseModel)``, it builds its heads itself.
 
-    The actor-loss passes (``all_q_forward``, ``q1_forward``) read the critic's parameters detached:
-    the actor's gradient reaches the actions only, and no gradient of the critic's own parameters,
-    which TD3 would discard, is computed; and the first head layer is split by input columns, so the
-    critic loss computes no gradient with respect to the shared last-step and action inputs (their
-    weight columns still get theirs).
-
-    One class serves SB3's two critic interfaces, which differ in the head's width and in what
-    ``forward`` returns: with ``n_quantiles=None`` it is ``ContinuousCritic``'s (TD3, SAC: one value per
-    head, a tuple of (batch, 1) tensors); with ``n_quantiles=N`` it is sb3-contrib TQC's ``Critic``
-    (N quantiles per head, one (batch, n_critics, N) tensor, and ``quantiles_total``). It subclasses
-    neither: both hold one features extractor for all heads, which a subclass would have to delete
-    again; as sb3-contrib's own ``Critic(BaseModel)`` does, the heads are built here directly.
-
-    :param observation_space: Observation space.
-    :param action_space: Action space.
     :param net_arch: Hidden layer sizes of each Q head.
-    :param features_extractors: One ``ContextTransformerExtractor`` per Q-network (``n_critics``
-        distinct modules, whose encoders' parameters are moved into the stack).
+    :param features_extractors: One ``ContextTransformerExtractor`` per Q-network, moved into the stack.
     :param features_dim: Output size of each features extractor.
     :param activation_fn: Activation function of the heads (a module without parameters).
-    :param normalize_images: Whether to divide image observations by 255.
     :param n_critics: Number of Q-networks.
-    :param share_features_extractor: Must be False: each Q has its own encoder, none is the actor's.
-    :param n_quantiles: None for one Q-value per network (TD3, SAC), or TQC's number of quantiles per network.
+    :param share_features_extractor: Must be False: each Q has its own encoder.
+    :param n_quantiles: None for one Q-value per network (TD3, SAC), or TQC's quantiles per network.
     """
 
     def __init__(
@@ -147,8 +125,7 @@ class ContextCritic(BaseModel):
         action_dim = get_action_dim(action_space)
         sizes = (features_dim + action_dim, n_quantiles or 1, net_arch, activation_fn)
         heads = [nn.Sequential(*create_mlp(*sizes)) for _ in range(n_critics)]
-        # The stacks are built on the meta device (no memory, no random draws); the per-critic
-        # parameters are then moved in, row j from critic j.
+        # Stacks built on the meta device (no memory, no draws), then filled: row j from critic j.
         with th.device("meta"):
             self.encoders = TrXLIEncoder(extractor.token_dim, extractor.window_len, extractor.settings, n_critics)
             self.q_heads = nn.Sequential(*(_stacked_like(layer, n_critics) for layer in heads[0]))
@@ -159,25 +136,14 @@ class ContextCritic(BaseModel):
         self.q_heads.load_state_dict({name: th.stack([state[name] for state in layers]) for name in layers[0]}, assign=True)
         self.register_load_state_dict_pre_hook(legacy.stack_critic_state_hook)
 
-    def _preprocess(self, obs: PyTorchObs) -> PyTorchObs:
-        return preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)
-
-    def _outputs(self, q_values: tuple[th.Tensor, ...]) -> tuple[th.Tensor, ...] | th.Tensor:
-        """Each network's (batch, width) output in the interface of the algorithm: a tuple, or TQC's stack."""
-        return q_values if self.n_quantiles is None else th.stack(q_values, dim=1)
-
     #: In ``forward``, encode under ``no_grad`` when the actions carry a gradient (see :func:`actor_reads`).
     detach_encoders_for_actor: bool = True
 
-    def _encoders_need_grad(self, actions: th.Tensor) -> bool:
-        return th.is_grad_enabled() and not (self.detach_encoders_for_actor and actor_reads(actions))
-
     def _encode(self, obs: PyTorchObs, critics: slice) -> tuple[th.Tensor, th.Tensor | None]:
-        """
-        The selected critics' encodings (n, batch, d_model), and the raw last-step token (batch, token_dim) for v1.
-        """
+        """The selected critics' encodings (n, batch, d_model), and the raw last-step token (batch, token_dim) for v1."""
         assert isinstance(obs, dict)
-        tokens = goal_tokens(self._preprocess(obs))  # type: ignore[arg-type]
+        preprocessed = preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)
+        tokens = goal_tokens(preprocessed)  # type: ignore[arg-type]
         if critics == slice(None):
             encoded = self.encoders(tokens)
         else:
@@ -189,14 +155,11 @@ class ContextCritic(BaseModel):
         self, encoded: th.Tensor, last_step: th.Tensor | None, actions: th.Tensor, critics: slice, frozen: bool
     ) -> th.Tensor:
         """
-        The selected heads on ``cat(encoded, last_step, actions)``, shape (n, batch, 1).
+        The selected heads on ``cat(encoded, last_step, actions)``, shape (n, batch, width).
 
-        The first layer is split by its input columns instead of reading a concatenation: the columns
-        that all critics share (last step, actions) go through one batched matmul of the shared input,
-        and backward computes no gradient for inputs that need none (the last step and the actions in
-        the critic loss; everything but the actions with ``frozen``).
-
-        :param frozen: Read the heads' parameters detached: the gradient reaches the actions only.
+        The first layer is split by its input columns: the shared ones (last step, actions) go through
+        one batched matmul of the shared input, and backward computes no gradient for inputs that need
+        none. ``frozen`` reads the heads' parameters detached: the gradient reaches the actions only.
         """
         first = self.q_heads[0]
         assert isinstance(first, StackedLinear) and first.bias is not None
@@ -236,61 +199,55 @@ class ContextCritic(BaseModel):
 
     def forward(self, obs: PyTorchObs, actions: th.Tensor) -> Any:
         every = slice(None)
-        with th.set_grad_enabled(self._encoders_need_grad(actions)):
+        with th.set_grad_enabled(th.is_grad_enabled() and not (self.detach_encoders_for_actor and actor_reads(actions))):
             encoded, last_step = self._encode(obs, every)
-        return self._outputs(self._q_values(encoded, last_step, actions, every, frozen=False).unbind(0))
+        q_values = self._q_values(encoded, last_step, actions, every, frozen=False).unbind(0)
+        return q_values if self.n_quantiles is None else th.stack(q_values, dim=1)
+
+    def _frozen_q(self, obs: PyTorchObs, actions: th.Tensor, critics: slice) -> th.Tensor:
+        """The selected critics' values (n, batch, width) for the actor loss: the gradient reaches ``actions`` only."""
+        with th.no_grad():
+            encoded, last_step = self._encode(obs, critics)
+        return self._q_values(encoded, last_step, actions, critics, frozen=True)
 
     def all_q_forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
-        """
-        Every Q-value with the critic frozen, for the actor loss (gradient flows through ``actions`` only).
-
-        :param obs: Observation.
-        :param actions: Actions, typically the actor's.
-        :return: One (batch, 1) tensor per critic.
-        """
-        every = slice(None)
-        with th.no_grad():
-            encoded, last_step = self._encode(obs, every)
-        return tuple(self._q_values(encoded, last_step, actions, every, frozen=True).unbind(0))
+        """Every critic's (batch, 1) value for the actor loss, the gradient flowing through ``actions`` only."""
+        return tuple(self._frozen_q(obs, actions, slice(None)).unbind(0))
 
     def q1_forward(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
-        first = slice(0, 1)
-        with th.no_grad():
-            encoded, last_step = self._encode(obs, first)
-        return self._q_values(encoded, last_step, actions, first, frozen=True)[0]
+        return self._frozen_q(obs, actions, slice(0, 1))[0]
 
 
 class ContextPolicyMixin(BasePolicy):
     """
     What the context window changes in an SB3 actor-critic policy, written once for TD3, SAC and TQC.
 
-    SB3's ``TD3Policy``, ``SACPolicy`` and sb3-contrib's ``TQCPolicy`` build their actor (and actor
-    target) in ``_build`` through ``make_features_extractor``, so setting ``features_extractor_class``
-    gives every actor its own ``ContextTransformerExtractor`` with no change to the actor classes.
-    Their critics are the part that differs (one extractor for all Q-networks upstream): this mixin,
-    placed before the upstream policy in the bases, replaces ``make_critic`` with one that builds a
-    ``ContextCritic`` with an encoder per Q-network, and adds the settings to what is saved. Its
-    ``__init__`` takes the context arguments and hands every argument the upstream ``__init__``
-    declares to it (gSDE's and TQC's quantiles included), so that no policy repeats the upstream signature.
+    The upstream policies build every actor through ``make_features_extractor``, so setting
+    ``features_extractor_class`` gives each its own ``ContextTransformerExtractor``. This mixin, placed
+    before the upstream policy in the bases, replaces ``make_critic`` with one that builds a
+    ``ContextCritic`` (an encoder per Q-network; hence the subclasses' ``type: ignore[misc]``), saves
+    the settings, and hands the upstream ``__init__`` every argument it declares, so that no policy
+    repeats its signature.
 
     :param observation_space: Goal-env Dict space (from ``ContextWindowWrapper`` or not: a window of one).
     :param action_space: Action space.
     :param lr_schedule: Learning rate schedule (could be constant).
-    :param net_arch: Hidden layer sizes of the heads, a list or ``dict(pi=[...], qf=[...])``; the paper's
-        heads have depth three, hence ``[256, 256, 256]`` by default.
+    :param net_arch: Hidden layer sizes of the heads, a list or ``dict(pi=[...], qf=[...])``; by default
+        ``[256, 256, 256]``, the paper's depth of three.
     :param optimizer_class: The optimizer to use, ``th.optim.Adam`` by default.
-    :param optimizer_kwargs: Additional keyword arguments, excluding the learning rate, for the optimizer.
-        With Adam and neither ``fused`` nor ``foreach`` given, ``fused=True`` is added.
+    :param optimizer_kwargs: The optimizer's keyword arguments but the learning rate; Adam gets ``fused=True``
+        unless ``fused`` or ``foreach`` is given.
     :param share_features_extractor: Must be False: the actor and each Q have their own encoder.
-    :param kwargs: The upstream policy's other arguments (``activation_fn``, ``n_critics``, SAC's and
-        TQC's ``use_sde``, which must be False, TQC's ``n_quantiles``, ...), and the transformer's
-        settings by name, ``sb3_conther.TransformerSettings``' fields: ``d_model`` (64), ``n_heads`` (2),
-        ``n_layers`` (1), ``ff_dim`` (128), ``gated`` (False), ``gate_bias`` (2.0), ``concat_last_step``
-        (True: v1; False: v0). 0.3.0's ``batched_critics`` is accepted, ignored, with a DeprecationWarning.
+    :param kwargs: The upstream policy's other arguments (``n_critics``, TQC's ``n_quantiles``, ...; ``use_sde``
+        must be False), and ``sb3_conther.TransformerSettings``' fields by name (``d_model``, ``n_heads``,
+        ``n_layers``, ``ff_dim``, ``gated``, ``gate_bias``, ``concat_last_step``). 0.3.0's
+        ``batched_critics`` is accepted, ignored, with a DeprecationWarning.
     """
 
     settings: TransformerSettings
     critic_kwargs: dict[str, Any]
+    critic: ContextCritic
+    critic_target: ContextCritic
 
     def __init__(
         self,
@@ -325,8 +282,7 @@ class ContextPolicyMixin(BasePolicy):
         legacy.drop_batched_critics(transformer, name)
         self.settings = TransformerSettings.from_kwargs(transformer, what=name)
         if optimizer_class is th.optim.Adam and not {"fused", "foreach"} & set(optimizer_kwargs or {}):
-            # One fused kernel for all parameters instead of Adam's per-tensor Python loop: the same
-            # update to float rounding, in fewer operator calls.
+            # One fused kernel for all parameters instead of a per-tensor loop: the same update to float rounding.
             optimizer_kwargs = {**(optimizer_kwargs or {}), "fused": True}
         super().__init__(  # type: ignore[call-arg]  # the upstream policy's, next in the bases
             observation_space,
@@ -358,12 +314,7 @@ class ContextPolicyMixin(BasePolicy):
             optimizer.register_load_state_dict_pre_hook(functools.partial(legacy.upgrade_optimizer_state, module))
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> ContextCritic:
-        """
-        A critic with an encoder of its own per Q-network (and the upstream policy's critic arguments).
-
-        :param features_extractor: Must be None: no encoder is shared.
-        :return: The critic, its encoders drawn one after the other, as separate extractors.
-        """
+        """A critic with an encoder per Q-network, drawn one after the other; ``features_extractor`` must be None."""
         if features_extractor is not None:
             raise ValueError(f"{type(self).__name__}'s critic builds its own encoders; it takes no shared features extractor.")
         critic_kwargs: dict[str, Any] = dict(self.critic_kwargs)
@@ -372,78 +323,46 @@ class ContextPolicyMixin(BasePolicy):
         return ContextCritic(**critic_kwargs).to(self.device)
 
 
-# ContextCritic is not a ContinuousCritic (it has an encoder per network): make_critic returns another type.
 class TransformerTD3Policy(ContextPolicyMixin, TD3Policy):  # type: ignore[misc]
     """
     Context Transformer policy for TD3 and CONTHER (CONTHER, section II-C).
 
-    Each step of the window becomes a token ``cat(observation, desired_goal)``; a TrXL-I encoder
-    (``ContextTransformerExtractor``) reads the window and its last-token output, followed by the raw
-    last-step token when ``concat_last_step`` is True (CONTHER-v1; False is v0), feeds a fully connected
-    head. The actor has one encoder and a tanh head; the critic has one encoder and one head per
-    Q-value, with the action joining at the head's input. A Dict space without a window is a window of
-    one, which gives the paper's TD3 and TD3+HER baselines the same architecture.
-
-    Its arguments are ``ContextPolicyMixin``'s: the spaces, the schedule, ``net_arch`` (default
-    ``[256, 256, 256]``), the optimizer, the transformer's settings by name, and SB3's ``TD3Policy``
-    arguments (``activation_fn``, ``normalize_images``, ``n_critics``: the number of Q-values, each with
-    its own encoder and head).
+    A TrXL-I encoder (``ContextTransformerExtractor``) reads the window's tokens ``cat(observation,
+    desired_goal)``; its last-token output, with the raw last-step token in CONTHER-v1, feeds a fully
+    connected head. The actor has one encoder and a tanh head, each of the critic's Q-values its own
+    encoder and head. A space without a window is a window of one: the paper's TD3 and TD3+HER
+    baselines. The arguments are ``ContextPolicyMixin``'s, with SB3's ``TD3Policy`` ones.
 
     Paper: https://arxiv.org/abs/2503.15895
     """
 
-    critic: ContextCritic  # type: ignore[assignment]
-    critic_target: ContextCritic  # type: ignore[assignment]
 
-
-# make_critic returns a ContextCritic, not a ContinuousCritic (an encoder per network).
 class TransformerSACPolicy(ContextPolicyMixin, SACPolicy):  # type: ignore[misc]
     """
     Context Transformer policy for SAC (alias ``"ContextTransformerPolicy"`` once ``sb3_conther`` is imported).
 
-    The actor is SAC's squashed Gaussian (tanh of a diagonal Gaussian) reading the window through its own
-    ``ContextTransformerExtractor``; each of the ``n_critics`` Q-networks has its own encoder and head,
-    the action joining at the head's input (``ContextCritic``), as in ``TransformerTD3Policy``. gSDE
-    (``use_sde=True``) is not supported. SAC's actor loss reads the critic through ``forward``; the
-    critics then encode without gradients (``actor_reads``), which upstream's would compute and discard.
-
-    A windowed space needs ``replay_buffer_class=ContextHerReplayBuffer``: SB3's ``HerReplayBuffer``
-    cannot relabel windows, and is refused, with what to use, when training starts
-    (``sb3_conther.core.buffers.check_replay_buffer``).
-
-    Its arguments are ``ContextPolicyMixin``'s: the spaces, the schedule, ``net_arch`` (default
-    ``[256, 256, 256]``, as for TD3), the optimizer (fused Adam by default), the transformer's settings
-    by name, and SB3's ``SACPolicy`` arguments (``use_sde`` must be False).
+    SAC's squashed Gaussian actor and ``ContextCritic`` critics, as in ``TransformerTD3Policy``; gSDE is
+    not supported. A windowed space needs ``replay_buffer_class=ContextHerReplayBuffer`` (SB3's
+    ``HerReplayBuffer`` is refused when training starts). The arguments are ``ContextPolicyMixin``'s,
+    with SB3's ``SACPolicy`` ones.
     """
 
-    critic: ContextCritic  # type: ignore[assignment]
-    critic_target: ContextCritic  # type: ignore[assignment]
 
-
-# make_critic returns a ContextCritic(n_quantiles=...), not sb3-contrib's Critic (an encoder per network).
 class TransformerTQCPolicy(ContextPolicyMixin, TQCPolicy):  # type: ignore[misc]
     """
     Context Transformer policy for TQC (alias ``"ContextTransformerPolicy"`` once ``sb3_conther`` is imported).
 
-    As ``TransformerSACPolicy``, with TQC's quantile critics: each of the ``n_critics`` networks has its
-    own encoder and a head of ``n_quantiles`` outputs (``ContextCritic(n_quantiles=...)``), and
-    ``forward`` returns TQC's (batch, n_critics, n_quantiles) tensor. gSDE is not supported.
-
-    Its arguments are ``ContextPolicyMixin``'s, with sb3-contrib's ``TQCPolicy`` arguments
-    (``n_quantiles``: quantiles per critic network; ``use_sde`` must be False).
+    As ``TransformerSACPolicy``, with quantile critics (``ContextCritic(n_quantiles=...)``). The arguments
+    are ``ContextPolicyMixin``'s, with sb3-contrib's ``TQCPolicy`` ones.
     """
-
-    critic: ContextCritic  # type: ignore[assignment]
-    critic_target: ContextCritic  # type: ignore[assignment]
 
 
 def register_policy_aliases() -> None:
-    """
-    Make ``"ContextTransformerPolicy"`` name the context policy of SB3's TD3, DDPG and SAC and sb3-contrib's TQC.
+    """Make ``"ContextTransformerPolicy"`` name the context policy of TD3, DDPG, SAC and TQC (``CONTHER`` has its own)."""
+    register_aliases(POLICY_ALIAS, TransformerTD3Policy, TransformerSACPolicy, TransformerTQCPolicy)
 
-    Called when ``sb3_conther`` is imported; ``CONTHER`` carries the alias in its own ``policy_aliases``.
-    """
-    for algo in (TD3, DDPG):
-        algo.policy_aliases[POLICY_ALIAS] = TransformerTD3Policy
-    SAC.policy_aliases[POLICY_ALIAS] = TransformerSACPolicy
-    TQC.policy_aliases[POLICY_ALIAS] = TransformerTQCPolicy
+
+def register_aliases(alias: str, td3: type[BasePolicy], sac: type[BasePolicy], tqc: type[BasePolicy]) -> None:
+    """Make ``alias`` name ``td3`` on SB3's TD3 and DDPG, ``sac`` on SAC and ``tqc`` on sb3-contrib's TQC."""
+    for algo, policy in ((TD3, td3), (DDPG, td3), (SAC, sac), (TQC, tqc)):
+        algo.policy_aliases[alias] = policy

@@ -32,8 +32,7 @@ def window_len_of(observation_space: spaces.Space) -> int | None:
     """
     K+1 of a goal-env space windowed by :class:`ContextWindowWrapper`, None for any other space.
 
-    A space carries a window when ``desired_goal`` has one more axis than ``achieved_goal`` (the
-    wrapper windows the first and leaves the second the current step); the window is its first axis.
+    A space is windowed when ``desired_goal`` has one more axis than ``achieved_goal``, the window's.
     """
     if not isinstance(observation_space, spaces.Dict):
         return None
@@ -47,32 +46,21 @@ class ContextWindowWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """
     Context window over a goal env (CONTHER, section II-B: the actor reads the last K+1 steps).
 
-    Every key of the Dict observation but ``achieved_goal`` becomes a window of the last
-    ``context_len + 1`` steps, oldest first, so ``observation`` has shape (K+1, obs_dim) and
-    ``desired_goal`` (K+1, goal_dim). ``achieved_goal`` stays the current step: rewards are a function
-    of the current achieved goal and the current desired goal only. At reset the window is filled by
-    repeating the first step (the paper's "Init context B").
+    Every key but ``achieved_goal`` becomes a window of the last ``context_len + 1`` steps, oldest
+    first: ``observation`` (K+1, obs_dim), ``desired_goal`` (K+1, goal_dim). ``achieved_goal`` stays
+    the current step, as rewards read the current goals only. At reset the window repeats the first
+    step (the paper's "Init context B"). The policy stays stateless: rollouts and evaluation see windows.
 
-    The policy stays stateless: rollouts, evaluation and videos all see windows.
+    With ``past_actions=True`` each step's ``observation`` ends with the action taken before it (zeros
+    at reset), as LSTM-TD3 (Meng et al. 2021) and the recurrent baselines of Ni et al. (2022) read
+    past actions; under an action delay the pending actions are then in the window.
 
-    With ``past_actions=True`` each step's ``observation`` ends with the action taken before that
-    step (zeros at reset, where the window is padded with the first step like everything else), as
-    the memory of LSTM-TD3 (Meng et al. 2021) and the recurrent off-policy baselines of Ni et al.
-    (2022) reads past actions. Under an action delay the pending actions are then in the window. A
-    policy token, ``cat(observation, desired_goal)``, holds it too, and so does CONTHER-v1's raw
-    last-step vector; ``ContextHerReplayBuffer`` stores and rebuilds it as the rest of the
-    observation, and relabelling does not touch it.
-
-    :param env: A goal env (Dict observation space with ``observation``, ``achieved_goal`` and
-        ``desired_goal``, each one-dimensional).
-    :param context_len: K, the number of previous steps the window carries (the paper uses 6).
-        0 gives windows of one step.
-    :param past_actions: Append the previous action to each step's ``observation`` (a one-dimensional
-        Box action space only).
+    :param env: A goal env whose ``observation``, ``achieved_goal`` and ``desired_goal`` are one-dimensional.
+    :param context_len: K, the number of previous steps in the window (the paper uses 6; 0: one step).
+    :param past_actions: Append the previous action to each step's ``observation`` (1-D Box actions only).
     """
 
-    #: Also the value of a wrapper pickled before the option existed (an epoch checkpoint of 0.3.0), so
-    #: that such a run resumes.
+    #: Also the value of a wrapper pickled before the option existed (a 0.3.0 epoch checkpoint resumes).
     past_actions: bool = False
 
     def __init__(self, env: gym.Env, context_len: int = 6, past_actions: bool = False) -> None:
@@ -93,75 +81,47 @@ class ContextWindowWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.window_len = self.context_len + 1
         self.past_actions = bool(past_actions)
         self.windowed_keys = tuple(key for key in space.spaces if key != "achieved_goal")
-        new_spaces: dict[str, spaces.Space] = {}
         if self.past_actions:
-            action_space = env.action_space
-            if not isinstance(action_space, spaces.Box) or len(action_space.shape) != 1:
-                raise ValueError(
-                    f"past_actions=True appends the previous action to the observation, which needs a one-dimensional "
-                    f"Box action space; {env} has {action_space}. Pass past_actions=False."
-                )
-            obs_space = space["observation"]
-            if not isinstance(obs_space, spaces.Box) or len(obs_space.shape) != 1:
-                raise ValueError(
-                    f"past_actions=True appends the previous action to the observation, which needs a one-dimensional "
-                    f"Box observation; {env} has {obs_space}. Pass past_actions=False."
-                )
+            action_space, obs_space = env.action_space, space["observation"]
+            for what, sub in (("action space", action_space), ("observation", obs_space)):
+                if not isinstance(sub, spaces.Box) or len(sub.shape) != 1:
+                    raise ValueError(
+                        f"past_actions=True appends the previous action to the observation, which needs a one-dimensional "
+                        f"Box {what}; {env} has {sub}. Pass past_actions=False."
+                    )
+            assert isinstance(action_space, spaces.Box) and isinstance(obs_space, spaces.Box)
             self._no_action = np.zeros(action_space.shape, obs_space.dtype)
             # The bounds include 0, the "no action yet" of the first step, whatever the action space's bounds.
-            low = np.minimum(action_space.low, 0).astype(obs_space.dtype)
-            high = np.maximum(action_space.high, 0).astype(obs_space.dtype)
-            space = spaces.Dict(
-                {
-                    **space.spaces,
-                    "observation": spaces.Box(
-                        low=np.concatenate([obs_space.low, low]),
-                        high=np.concatenate([obs_space.high, high]),
-                        dtype=obs_space.dtype,  # type: ignore[arg-type]
-                    ),
-                }
-            )
-        for key, subspace in space.spaces.items():
+            low = np.concatenate([obs_space.low, np.minimum(action_space.low, 0).astype(obs_space.dtype)])
+            high = np.concatenate([obs_space.high, np.maximum(action_space.high, 0).astype(obs_space.dtype)])
+            observation = spaces.Box(low=low, high=high, dtype=obs_space.dtype)  # type: ignore[arg-type]
+            space = spaces.Dict({**space.spaces, "observation": observation})
+        new_spaces: dict[str, spaces.Space] = {}
+        for key, sub in space.spaces.items():
             if key not in self.windowed_keys:
-                new_spaces[key] = subspace
-                continue
-            if isinstance(subspace, spaces.MultiBinary) and len(subspace.shape) == 1:
-                low, high = np.zeros(subspace.shape, subspace.dtype), np.ones(subspace.shape, subspace.dtype)
-            elif isinstance(subspace, spaces.Box) and len(subspace.shape) == 1:
-                low, high = subspace.low, subspace.high
+                new_spaces[key] = sub
+            elif isinstance(sub, (spaces.Box, spaces.MultiBinary)) and len(sub.shape) == 1:
+                low, high = (sub.low, sub.high) if isinstance(sub, spaces.Box) else (np.zeros(sub.shape), np.ones(sub.shape))
+                new_spaces[key] = spaces.Box(
+                    low=np.repeat(np.asarray(low, sub.dtype)[None], self.window_len, axis=0),
+                    high=np.repeat(np.asarray(high, sub.dtype)[None], self.window_len, axis=0),
+                    dtype=sub.dtype,  # type: ignore[arg-type]
+                )
             else:
                 raise ValueError(
                     f"ContextWindowWrapper needs a one-dimensional Box (or MultiBinary) space under '{key}', got "
-                    f"{subspace}; it may already be windowed (wrap the raw env once) or be an image (flatten it first)."
+                    f"{sub}; it may already be windowed (wrap the raw env once) or be an image (flatten it first)."
                 )
-            new_spaces[key] = spaces.Box(
-                low=np.repeat(low[None], self.window_len, axis=0),
-                high=np.repeat(high[None], self.window_len, axis=0),
-                dtype=subspace.dtype,  # type: ignore[arg-type]
-            )
-        window_space = spaces.Dict(new_spaces)
-        self.observation_space = window_space
-        self._keys = tuple(window_space.spaces)  # the Dict's own (sorted) key order
+        self.observation_space = spaces.Dict(new_spaces)
+        self._keys = tuple(self.observation_space.spaces)  # the Dict's own (sorted) key order
         self._windows: dict[str, np.ndarray] = {}
-
-    def _fill(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        self._windows = {key: np.repeat(np.asarray(obs[key])[None], self.window_len, axis=0) for key in self.windowed_keys}
-        return self._current(obs)
-
-    def _push(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        for key in self.windowed_keys:
-            window = self._windows[key]
-            window[:-1] = window[1:]
-            window[-1] = obs[key]
-        return self._current(obs)
 
     def _current(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         # Copies: the caller may keep the returned arrays (SB3 stores them) while the window moves on.
-        out = {key: self._windows[key].copy() for key in self.windowed_keys}
-        for key in obs:
-            if key not in out:
-                out[key] = np.array(obs[key], copy=True)
-        return {key: out[key] for key in self._keys}
+        return {
+            key: self._windows[key].copy() if key in self.windowed_keys else np.array(obs[key], copy=True)
+            for key in self._keys
+        }
 
     def _with_action(self, obs: dict[str, np.ndarray], action: Any | None) -> dict[str, np.ndarray]:
         """``obs`` with ``action`` (the one taken before this step; None at reset) after its observation."""
@@ -172,21 +132,22 @@ class ContextWindowWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, np.ndarray], dict]:
         obs, info = self.env.reset(seed=seed, options=options)
-        return self._fill(self._with_action(obs, None)), info
+        obs = self._with_action(obs, None)
+        self._windows = {key: np.repeat(np.asarray(obs[key])[None], self.window_len, axis=0) for key in self.windowed_keys}
+        return self._current(obs), info
 
     def step(self, action: Any) -> tuple[dict[str, np.ndarray], SupportsFloat, bool, bool, dict[str, Any]]:
         if not self._windows:
             raise RuntimeError("ContextWindowWrapper.step() was called before reset(); call env.reset() first.")
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return self._push(self._with_action(obs, action)), reward, terminated, truncated, info
+        obs = self._with_action(obs, action)
+        for key, window in self._windows.items():
+            window[:-1] = window[1:]
+            window[-1] = obs[key]
+        return self._current(obs), reward, terminated, truncated, info
 
     def compute_reward(self, achieved_goal: np.ndarray, desired_goal: np.ndarray, info: Any) -> Any:
-        """
-        Reward of the wrapped env for the current step.
-
-        ``desired_goal`` may be single-step, shape (goal_dim,) or (batch, goal_dim), or a window,
-        shape (K+1, goal_dim) or (batch, K+1, goal_dim): a window is read at its last step.
-        """
+        """The wrapped env's reward; a ``desired_goal`` window, (K+1, G) or (batch, K+1, G), is read at its last step."""
         achieved_goal = np.asarray(achieved_goal)
         desired_goal = np.asarray(desired_goal)
         if desired_goal.ndim == achieved_goal.ndim + 1:

@@ -3,23 +3,21 @@
     python -m sb3_conther.compare --env UR3Reach-v0 --seeds 0 1 2            # all five variants
     python -m sb3_conther.compare --env UR3Reach-v0 --variants conther_v1 --seeds 0 --progress
 
-The comparison is a study (:mod:`sb3_conther.experiments.study`) named after ``--out``, of one group,
-the task, run here without a queue: its runs train in ``<out>/<env>/<variant>/seed_<s>`` (a study's
-``<runs>/<study>/<group>/<variant>/seed_<s>``), as many in parallel as ``--jobs``
-(default: the number of cores), each on one torch thread; a finished run is kept and a partial one
-continues from its last epoch checkpoint. Each finished run's ``epochs.csv`` is copied to
-``<results>/<env>/<variant>/seed_<s>.csv`` (``--export``, default ``<out>/results``), the layout the
-studies keep in git, and the report is the study's, from those CSVs alone: ``<out>/<env>_summary.md``
-(the paper's metric and final-step success over the last ``--last`` epochs with 95 % bootstrap
-intervals over seeds, and CONTHER-v1's gains, which the paper gives as +38.46 over the mean of the
-other four and +28.21 over TD3+HER) and ``<out>/<env>_comparison.png`` (the paper's panels: actor
-loss, critic loss, mean reward and success rate per epoch, mean and 95 % band over seeds).
+The comparison is a study (:mod:`sb3_conther.experiments.study`) named after ``--out`` whose one group
+is the task, run here without a queue: its runs train in ``<out>/<env>/<variant>/seed_<s>``, ``--jobs``
+at a time, each on one torch thread; a finished run is kept and a partial one continues from its last
+epoch checkpoint. Finished runs' CSVs go to ``<results>/<env>/<variant>/seed_<s>.csv`` (``--export``,
+default ``<out>/results``), the studies' layout, and the report is the study's, from those CSVs alone:
+``<out>/<env>_summary.md`` (the group's table, with CONTHER-v1's gains, which the paper gives as +38.46
+over the mean of the other four and +28.21 over TD3+HER) and ``<out>/<env>_comparison.png`` (the
+paper's panels per epoch: actor loss, critic loss, mean reward and success rate, mean and 95 % band).
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import functools
 import os
 import time
 from collections.abc import Sequence
@@ -33,18 +31,17 @@ from sb3_conther.data import HYPERPARAMS
 from sb3_conther.experiments import report as reports
 from sb3_conther.experiments import runs as runner
 from sb3_conther.experiments import study as studies
-from sb3_conther.experiments.runs import PAPER_VARIANTS, VARIANTS, label
+from sb3_conther.experiments.runs import PAPER_VARIANTS, VARIANTS
 
 
 def comparison(args: argparse.Namespace, results: Path) -> studies.Study:
     """The comparison's one-group study (the group is the task) with its results in ``results``."""
-    overrides = [f"buffer_size:{args.buffer_size}"] if args.buffer_size else []
     bad = [item for item in args.env_kwargs or [] if ":" not in item]
     if bad:
         raise ValueError(f"--env-kwargs takes KEY:VALUE items, as rl_zoo3's, e.g. max_joint_acceleration:None; got {bad}")
-    env_kwargs = dict(item.split(":", 1) for item in args.env_kwargs or [])
+    env_kwargs = {key: _literal(value) for key, value in (item.split(":", 1) for item in args.env_kwargs or [])}
     group = dict(name=args.env, task=args.env, variants=list(args.variants), seeds=list(args.seeds))
-    group.update(epochs=args.epochs, env_kwargs={key: _literal(value) for key, value in env_kwargs.items()})
+    group.update(epochs=args.epochs, env_kwargs=env_kwargs)
     if args.algo != "conther":
         group["algo"] = args.algo
     return studies.Study(
@@ -54,7 +51,7 @@ def comparison(args: argparse.Namespace, results: Path) -> studies.Study:
         episodes_per_epoch=args.episodes_per_epoch,
         eval_episodes=args.eval_episodes,
         hyperparams=args.hyperparams,
-        overrides=overrides,
+        overrides=[f"buffer_size:{args.buffer_size}"] if args.buffer_size else [],
         stop_when_solved=args.stop_when_solved,
     )
 
@@ -76,7 +73,7 @@ def _literal(value: str) -> object:
 
 def write_report(study: studies.Study, out: Path, last: int) -> tuple[Path, Path | None, str, dict[str, list[Any]]]:
     """
-    The study's table of the group into ``<out>/<env>_summary.md`` and the paper's panels into ``<env>_comparison.png``.
+    The group's table into ``<out>/<env>_summary.md`` and the paper's panels into ``<out>/<env>_comparison.png``.
 
     :return: The two paths, the table, and the finished runs per variant label that the figure drew.
     """
@@ -84,8 +81,7 @@ def write_report(study: studies.Study, out: Path, last: int) -> tuple[Path, Path
     table, _ = reports.group_table(study, cell.group, cell.task, cell.epochs, last)
     path = out / f"{cell.task}_summary.md"
     path.write_text(table + "\n")
-    finished, _ = study.group_runs_of(cell.group)
-    curves = {label(v): [finished[v][s] for s in sorted(finished[v])] for v in reports.ordered_variants(list(finished))}
+    curves = reports.variant_curves(study.group_runs_of(cell.group)[0])
     title = f"{cell.task}: mean over seeds, 95 % bootstrap band"
     figure = out / f"{cell.task}_comparison.png"
     return path, reports.plot_curves(study, curves, title, figure, panels=reports.PAPER_PANELS, x="epoch"), table, curves
@@ -99,16 +95,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--algo", default="conther", choices=["conther", "td3"], help="one actor loss for all variants (default: each one's)"
     )
-    parser.add_argument("--epochs", type=int, default=None, help="default: the paper's (25 reach, 20 trajectory tasks)")
+    parser.add_argument("--epochs", type=int, help="default: the paper's (25 reach, 20 trajectory tasks)")
     parser.add_argument("--episodes-per-epoch", type=int, default=50)
     parser.add_argument("--eval-episodes", type=int, default=10)
     parser.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="runs in parallel")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per run")
-    parser.add_argument("--buffer-size", type=int, default=None, help="override the YAML's (for tiny budgets)")
+    parser.add_argument("--buffer-size", type=int, help="override the YAML's (for tiny budgets)")
     parser.add_argument(
         "--env-kwargs",
         nargs="+",
-        default=None,
         metavar="KEY:VALUE",
         help="env settings for every run, as rl_zoo3's --env-kwargs (they replace the YAML's env_kwargs), "
         "e.g. max_joint_acceleration:None for the ideal servo",
@@ -118,14 +113,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--progress", action="store_true", help="one run in the foreground with a progress bar")
     parser.add_argument("--last", type=int, default=5, help="epochs averaged in the table")
     parser.add_argument(
-        "--export", type=Path, default=None, metavar="DIR", help="results folder: DIR/<env>/<variant>/seed_<s>.csv "
-        "(default <out>/results)"
-    )  # fmt: skip
+        "--export", type=Path, metavar="DIR", help="results folder: DIR/<env>/<variant>/seed_<s>.csv (default <out>/results)"
+    )
     parser.add_argument("--no-train", action="store_true", help="start no run: report what the results hold")
     parser.add_argument(
         "--report",
         type=Path,
-        default=None,
         metavar="DIR",
         help="train nothing: the table and figure from DIR/<env>/<variant>/seed_<s>.csv alone, written into DIR "
         "(without --epochs, every run cut to the epochs all of them have)",
@@ -133,14 +126,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument(
         "--stop-when-solved",
         type=int,
-        default=None,
         metavar="N",
         help="stop a run once final-step success has been 1.0 for N epochs in a row (default: the full budget)",
     )
     parser.add_argument(
         "--video",
         type=int,
-        default=None,
         metavar="STEPS",
         help="after training, record STEPS steps of each run's final policy as an MP4 (rl_zoo3's record_video, "
         "offscreen) in <out>/videos/<variant>_seed_<s>/",
@@ -172,15 +163,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     if not args.no_train:
-
-        def train(cell: studies.Cell) -> float:
-            return studies.run_cell(study, cell, args.out.parent, args.threads, progress=args.progress, say=say)
-
+        say = functools.partial(print, flush=True)
+        train = functools.partial(
+            studies.run_cell, study, runs=args.out.parent, threads=args.threads, progress=args.progress, say=say
+        )
         with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
             list(pool.map(train, cells))
     if args.video is not None:
         for cell in cells:
-            folder = runner.run_dir(study.group_runs(args.out.parent, cell.group), cell.variant, cell.seed)
+            folder = study.run_folder(args.out.parent, cell)
             if runner.finished(folder, cell.epochs, args.stop_when_solved):
                 videos = args.out / "videos" / f"{cell.variant}_seed_{cell.seed}"
                 print(f"video: {study.run(cell, args.threads).record_video(folder, args.video, videos)}", flush=True)
@@ -194,10 +185,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(f"{name} success rate per epoch: {' '.join(f'{v:.2f}' for v in per_epoch)}")
     print(f"\nwall time of this command: {time.perf_counter() - start:.0f} s")
     print(f"figure: {figure}\ntable:  {path}")
-
-
-def say(message: str) -> None:
-    print(message, flush=True)
 
 
 if __name__ == "__main__":

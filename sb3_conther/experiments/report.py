@@ -1,20 +1,20 @@
 """
-Study reports, from the committed CSVs alone: per-run metrics, tables with 95 % bootstrap intervals
-over seeds, factorial effects and contrasts, figures, and the blocks they fill in Markdown files.
+Study reports from the committed CSVs alone: per-run metrics, tables with 95 % bootstrap intervals over
+seeds, factorial effects and contrasts, figures, and the blocks they fill in Markdown files.
 
-A run's metric is the paper's (the share of validation transitions that succeed, averaged over the
-last epochs); the intervals are percentile bootstraps over seeds (scipy), resampled within each set
-of runs. Nothing here trains or reads a run folder: the same CSVs give the same report anywhere.
+A run's metric is the paper's: the share of validation transitions that succeed, averaged over the last
+epochs. The intervals are percentile bootstraps over seeds (scipy), resampled within each set of runs.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import math
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,6 +26,8 @@ from sb3_conther.experiments.runs import VARIANTS, label
 if TYPE_CHECKING:
     from sb3_conther.experiments.study import Study
 
+#: Runs by seed, each its CSV's columns.
+Runs = dict[int, dict[str, np.ndarray]]
 #: Pairs whose difference in the paper's metric each group's table reports when both ran: (ours, baseline).
 PAIRS = (("conther_v1", "td3_her"), ("conther_v1", "sb3_td3_her"), ("tqc_context", "sb3_tqc_her"))
 #: The paper's baselines, against whose mean and best CONTHER-v1's gain is reported (section IV-B).
@@ -34,13 +36,19 @@ DOCS_BEGIN, DOCS_END = "<!-- study {name}: begin (python -m sb3_conther.study re
 #: The README's results table: ``report studies/<name>.yml --readme README.md`` rewrites what is between.
 README_BEGIN = "<!-- table {name}: begin (python -m sb3_conther.study report studies/{name}.yml --readme README.md) -->"
 README_END = "<!-- table {name}: end -->"
+#: The studies' figure: success against env steps.
+SUCCESS_PANELS = (("success_rate", "success rate (validation transitions)"), ("final_success_rate", "final-step success"))
+#: The paper's panels (its Fig. 4), against epochs: what ``compare`` draws.
+PAPER_PANELS = (
+    ("actor_loss", "actor loss"),
+    ("critic_loss", "critic loss"),
+    ("mean_reward", "mean reward"),
+    ("success_rate", "success rate (validation transitions)"),
+)
 
 
 def bootstrap_interval(samples: Sequence[np.ndarray], statistic: Any, n_resamples: int = 10_000) -> tuple[float, float]:
-    """
-    The 95 % percentile-bootstrap interval of ``statistic`` over independent samples (seeds resampled
-    with replacement within each sample); NaN with fewer than two seeds in any sample.
-    """
+    """The 95 % percentile-bootstrap interval of ``statistic``, seeds resampled within each sample; NaN if one has < 2."""
     from scipy.stats import bootstrap
 
     if any(len(sample) < 2 for sample in samples):
@@ -48,27 +56,44 @@ def bootstrap_interval(samples: Sequence[np.ndarray], statistic: Any, n_resample
     if all(np.ptp(sample) == 0 for sample in samples):  # every resample gives the same value
         value = float(statistic(*samples, axis=-1))
         return value, value
+    data = tuple(np.asarray(sample, dtype=float) for sample in samples)
     result = bootstrap(
-        tuple(np.asarray(sample, dtype=float) for sample in samples),
-        statistic,
-        n_resamples=n_resamples,
-        confidence_level=0.95,
-        method="percentile",
-        vectorized=True,
-        rng=np.random.default_rng(0),
+        data, statistic, n_resamples=n_resamples, method="percentile", vectorized=True, rng=np.random.default_rng(0)
     )
     return float(result.confidence_interval.low), float(result.confidence_interval.high)
 
 
+def _effect(samples: Sequence[np.ndarray], statistic: Any) -> tuple[float, float, float]:
+    """``statistic`` of the samples and its :func:`bootstrap_interval`: what :func:`_fmt` writes."""
+    return float(statistic(*samples)), *bootstrap_interval(samples, statistic)
+
+
+def _mean_interval(sample: np.ndarray, digits: int = 3) -> str:
+    return _fmt(*_effect([sample], _mean), digits)
+
+
+# The statistics (in percentage points but the mean), vectorized over resamples as scipy's bootstrap calls them.
 def _mean(x: np.ndarray, axis: int = -1) -> np.ndarray:
     return np.mean(x, axis=axis)
 
 
+def _diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
+    return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
+
+
+def _over_mean(first: np.ndarray, *rest: np.ndarray, axis: int = -1) -> np.ndarray:
+    return 100 * (np.mean(first, axis=axis) - np.mean([np.mean(r, axis=axis) for r in rest], axis=0))
+
+
+def _weighted(*samples: np.ndarray, weights: np.ndarray, axis: int = -1) -> np.ndarray:
+    """The samples' means weighted by ``weights`` and summed: an effect over the cells of a design."""
+    return 100 * np.tensordot(weights, np.stack([np.mean(s, axis=axis) for s in samples]), axes=(0, 0))
+
+
 def run_metrics(values: dict[str, np.ndarray], last: int = 5, threshold: float = 0.9) -> dict[str, float]:
     """
-    Per run: the paper's metric (share of validation transitions that succeed, mean of the last ``last``
-    epochs), final-step success over the same epochs, and the first epoch whose final-step success
-    reaches ``threshold`` (NaN if none did).
+    A run's paper's metric and its final-step success, each the mean over the last ``last`` epochs, and the
+    first epoch whose final-step success reaches ``threshold`` (NaN if none did).
     """
     reached = np.flatnonzero(values["final_success_rate"] >= threshold)
     return {
@@ -78,19 +103,25 @@ def run_metrics(values: dict[str, np.ndarray], last: int = 5, threshold: float =
     }
 
 
+def _metrics(runs: Runs, last: int) -> dict[str, np.ndarray]:
+    """Each of :func:`run_metrics` over the runs, an array in the order of their seeds."""
+    metrics = [run_metrics(runs[seed], last) for seed in sorted(runs)]
+    return {key: np.array([m[key] for m in metrics]) for key in ("success", "final", "epochs_to")}
+
+
 def read_results(
     folder: Path,
     epochs: int,
     variants: Sequence[str] | None = None,
     stop_when_solved: int | None = None,
     seeds: Sequence[int] | None = None,
-) -> tuple[dict[str, dict[int, dict[str, np.ndarray]]], list[str]]:
+) -> tuple[dict[str, Runs], list[str]]:
     """
     Finished runs per variant and seed from ``<folder>/<variant>/seed_<s>.csv`` (of ``variants`` and ``seeds``), and the rest.
 
     A run is finished with all its epochs (cut to ``epochs``), or stopped solved under ``stop_when_solved``.
     """
-    finished: dict[str, dict[int, dict[str, np.ndarray]]] = {}
+    finished: dict[str, Runs] = {}
     partial = []
     for path in sorted(folder.glob("*/seed_*.csv")):
         values = runner.read_epochs(path)
@@ -107,15 +138,23 @@ def read_results(
 def _fmt(mean: float, low: float, high: float, digits: int = 3, sign: bool = False) -> str:
     if math.isnan(mean):
         return "n/a"
-    number = f"{mean:+.{digits}f}" if sign else f"{mean:.{digits}f}"
-    if math.isnan(low):
-        return number
-    return f"{number} [{low:.{digits}f}, {high:.{digits}f}]"
+    number = f"{mean:{'+' if sign else ''}.{digits}f}"
+    return number if math.isnan(low) else f"{number} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
 def ordered_variants(variants: Sequence[str]) -> list[str]:
     known = list(VARIANTS)
     return sorted(variants, key=lambda v: (known.index(v) if v in known else len(known), v))
+
+
+def variant_curves(finished: dict[str, Runs]) -> dict[str, list[dict[str, np.ndarray]]]:
+    """:func:`plot_curves`' lines of :func:`read_results`' runs: per variant label, its runs in the order of their seeds."""
+    return {label(v): [finished[v][seed] for seed in sorted(finished[v])] for v in ordered_variants(list(finished))}
+
+
+def _groups(study: Study) -> dict[str, tuple[str, int]]:
+    """Each group's task and epochs, in the study's order."""
+    return {cell.group: (cell.task, cell.epochs) for cell in study.cells()}
 
 
 def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5) -> tuple[str, dict[str, Any]]:
@@ -131,23 +170,18 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
         "|---|---|---|---|---|",
     ]
     numbers: dict[str, Any] = {}
-    per_variant: dict[str, dict[str, np.ndarray]] = {}
+    success: dict[str, np.ndarray] = {}  # per variant, over its seeds
     for variant in ordered_variants(list(finished)):
         runs = finished[variant]
-        metrics = [run_metrics(runs[seed], last) for seed in sorted(runs)]
-        arrays = {key: np.array([m[key] for m in metrics]) for key in metrics[0]}
-        per_variant[variant] = arrays
-        cells = []
-        for key in ("success", "final"):
-            mean = float(np.mean(arrays[key]))
-            cells.append(_fmt(mean, *bootstrap_interval([arrays[key]], _mean)))
-            numbers[f"{variant}/{key}"] = mean
+        arrays = _metrics(runs, last)
+        success[variant] = arrays["success"]
+        cells = [_mean_interval(arrays[key]) for key in ("success", "final")]
+        numbers.update({f"{variant}/{key}": float(np.mean(arrays[key])) for key in ("success", "final")})
         # A run that never reached 0.9 counts as epochs + 1 (censored), so the mean is a lower bound there.
         to = np.where(np.isnan(arrays["epochs_to"]), epochs + 1, arrays["epochs_to"])
         reached = int(np.sum(~np.isnan(arrays["epochs_to"])))
         if reached:
-            mean_to = _fmt(float(np.mean(to)), *bootstrap_interval([to], _mean), digits=1)
-            cells.append(f"{mean_to} ({reached}/{len(to)} reached)")
+            cells.append(f"{_mean_interval(to, 1)} ({reached}/{len(to)} reached)")
         else:
             cells.append(f"not by epoch {epochs} (0/{len(to)})")
         seeds = ", ".join(str(seed) for seed in sorted(runs))
@@ -156,58 +190,30 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
     # The paper's two headline numbers are for point reaching on its UR3 (our UR3Reach-v0, any servo);
     # on other tasks the gains are shown without them.
     on_paper_task = task.startswith("UR3Reach")
-    baselines = [b for b in PAPER_BASELINES if b in per_variant]
-    if "conther_v1" in per_variant and len(baselines) > 1:
-        v1 = per_variant["conther_v1"]["success"]
-        others = [per_variant[b]["success"] for b in baselines]
-
-        def over_mean(first: np.ndarray, *rest: np.ndarray, axis: int = -1) -> np.ndarray:
-            return 100 * (np.mean(first, axis=axis) - np.mean([np.mean(r, axis=axis) for r in rest], axis=0))
-
-        gain = float(over_mean(v1, *others))
+    baselines = [b for b in PAPER_BASELINES if b in success]
+    if "conther_v1" in success and len(baselines) > 1:
+        gain, low, high = _effect([success["conther_v1"], *(success[b] for b in baselines)], _over_mean)
         numbers["gain_over_mean_pp"] = gain
+        paper = " (paper: +38.46)" if on_paper_task else ""
         names = ", ".join(label(b) for b in baselines)
-        gains.append(
-            f"- CONTHER-v1 over the mean of {names}: "
-            f"{_fmt(gain, *bootstrap_interval([v1, *others], over_mean), 1, True)} pp"
-            + (" (paper: +38.46)" if on_paper_task else "")
-        )
-
-    def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
-        return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
-
+        gains.append(f"- CONTHER-v1 over the mean of {names}: {_fmt(gain, low, high, 1, True)} pp{paper}")
     for ours, other in PAIRS:
-        if ours in per_variant and other in per_variant:
-            a, b = per_variant[ours]["success"], per_variant[other]["success"]
-            gain = float(diff(a, b))
-            numbers["gain_over_" + other + "_pp" if ours == "conther_v1" else f"gain_{ours}_over_{other}_pp"] = gain
+        if ours in success and other in success:
+            gain, low, high = _effect([success[ours], success[other]], _diff)
+            numbers[f"gain_over_{other}_pp" if ours == "conther_v1" else f"gain_{ours}_over_{other}_pp"] = gain
             paper = " (paper: +28.21)" if (ours, other) == ("conther_v1", "td3_her") and on_paper_task else ""
-            interval = _fmt(gain, *bootstrap_interval([a, b], diff), 1, True)
-            gains.append(f"- {label(ours)} over {label(other)}: {interval} pp{paper}")
-    if not per_variant:  # nothing finished: the caption alone, no table without rows
+            gains.append(f"- {label(ours)} over {label(other)}: {_fmt(gain, low, high, 1, True)} pp{paper}")
+    if not success:  # nothing finished: the caption alone, no table without rows
         lines = lines[:1]
     if gains:
         title = "Gain in success rate (paper's metric), percentage points [95 % bootstrap interval over seeds]:"
         lines += ["", title, "", *gains]
     if partial:
         lines += ["", f"Not in the table (unfinished): {', '.join(partial)}."]
-    declared = [c for c in study.cells() if c.group == group]
-    folder = study.group_results(group)
-    missing = [f"{c.variant}/seed_{c.seed}" for c in declared if not (folder / c.variant / f"seed_{c.seed}.csv").is_file()]
+    missing = [f"{c.variant}/seed_{c.seed}" for c in study.cells() if c.group == group and not study.results_csv(c).is_file()]
     if missing:
         lines += ["", f"No results yet (queued or running): {', '.join(missing)}."]
     return "\n".join(lines), numbers
-
-
-#: The studies' figure: success against env steps.
-SUCCESS_PANELS = (("success_rate", "success rate (validation transitions)"), ("final_success_rate", "final-step success"))
-#: The paper's panels (its Fig. 4), against epochs: what ``compare`` draws.
-PAPER_PANELS = (
-    ("actor_loss", "actor loss"),
-    ("critic_loss", "critic loss"),
-    ("mean_reward", "mean reward"),
-    ("success_rate", "success rate (validation transitions)"),
-)
 
 
 def plot_curves(
@@ -266,22 +272,26 @@ def plot_curves(
 
 def plot_group(study: Study, group: str, task: str, epochs: int, out: Path) -> Path | None:
     """A group's variants: mean and 95 % bootstrap band over seeds."""
-    finished, _ = study.group_runs_of(group, epochs)
-    curves = {label(v): [finished[v][seed] for seed in sorted(finished[v])] for v in ordered_variants(list(finished))}
+    curves = variant_curves(study.group_runs_of(group, epochs)[0])
     return plot_curves(study, curves, f"{study.name}, {group}: mean over seeds, 95 % bootstrap band", out / f"{group}.png")
+
+
+def _variant_runs(study: Study, group: str, variant: str | None = None) -> Runs:
+    """The finished runs of ``variant`` in ``group`` (default: its only one, as in a factorial cell), by seed."""
+    variant = variant or study.group_variants(group)[0]
+    return study.group_runs_of(group, variants=[variant])[0].get(variant, {})
+
+
+def _cells(study: Study) -> Iterator[tuple[str, dict[str, str], Runs]]:
+    """Per group of a factorial study: its name, its levels and its finished runs."""
+    for group in study.groups:
+        name = str(group.get("name", group["task"]))
+        yield name, {k: str(v) for k, v in group["levels"].items()}, _variant_runs(study, name)
 
 
 def _cell_runs(study: Study, last: int) -> dict[str, tuple[dict[str, str], dict[str, np.ndarray], list[int]]]:
     """Per group of a factorial study: its levels, its finished runs' metrics (arrays over seeds) and their seeds."""
-    cells: dict[str, tuple[dict[str, str], dict[str, np.ndarray], list[int]]] = {}
-    for group in study.groups:
-        name = str(group.get("name", group["task"]))
-        (variant,) = study.group_variants(name)
-        runs = study.group_runs_of(name)[0].get(variant, {})
-        metrics = [run_metrics(runs[seed], last) for seed in sorted(runs)]
-        arrays = {key: np.array([m[key] for m in metrics]) for key in ("success", "final")}
-        cells[name] = ({k: str(v) for k, v in group["levels"].items()}, arrays, sorted(runs))
-    return cells
+    return {name: (levels, _metrics(runs, last), sorted(runs)) for name, levels, runs in _cells(study)}
 
 
 def _design(study: Study, cells: dict[str, Any]) -> list[str] | None:
@@ -295,14 +305,12 @@ def _design(study: Study, cells: dict[str, Any]) -> list[str] | None:
 
 def factorial_report(study: Study, last: int = 5) -> str:
     """
-    A factorial study's report, from the CSVs alone: every cell, each factor's main effect, the two-factor
-    interactions and the declared contrasts, each with its 95 % bootstrap interval over seeds.
+    A factorial study's report: every cell, each factor's main effect, the two-factor interactions and the
+    declared contrasts, each with its 95 % bootstrap interval over seeds (resampled within each cell).
 
-    The effects use the cells of the full design (each factor at its two declared levels). A main
-    effect is the mean over the cells at a factor's second level minus that at its first; an interaction
-    of two factors is how much the first's effect changes when the second goes from its first level to
-    its second (each simple effect averaged over the other factors). Seeds are resampled within each
-    cell; the cells are independent runs.
+    The effects use the cells of the full design. A main effect is the mean over the cells at a factor's
+    second level minus that at its first; an interaction of two factors is how much the first's effect
+    changes when the second goes from its first level to its second.
     """
     factors = study.factors
     names = list(factors)
@@ -317,11 +325,10 @@ def factorial_report(study: Study, last: int = 5) -> str:
         "|---|" + "---|" * len(names) + "---|---|---|",
     ]
     for name, (levels, arrays, seeds) in cells.items():
-        if not seeds:
-            row = ["no finished run yet", "", ""]
+        if seeds:
+            row = [f"{len(seeds)} ({', '.join(map(str, seeds))})", *(_mean_interval(arrays[k]) for k in ("success", "final"))]
         else:
-            row = [f"{len(seeds)} ({', '.join(map(str, seeds))})"]
-            row += [_fmt(float(np.mean(arrays[k])), *bootstrap_interval([arrays[k]], _mean)) for k in ("success", "final")]
+            row = ["no finished run yet", "", ""]
         lines.append(f"| {name} | " + " | ".join(levels[f] for f in names) + " | " + " | ".join(row) + " |")
     design = _design(study, cells)
     samples = [cells[name][1]["success"] for name in design] if design else []
@@ -329,69 +336,39 @@ def factorial_report(study: Study, last: int = 5) -> str:
         lines += ["", "Effects: not yet (every cell of the full design needs at least two finished seeds)."]
     else:
         k = len(names)
-
-        def contrast(weights: np.ndarray) -> Any:
-            def statistic(*groups: np.ndarray, axis: int = -1) -> np.ndarray:
-                means = np.stack([np.mean(g, axis=axis) for g in groups])
-                return 100 * np.tensordot(weights, means, axes=(0, 0))
-
-            return statistic
-
-        # Corner i's level of factor f: bit (k - 1 - f) of i (itertools.product, first factor slowest).
-        signs = np.array([[1.0 if (i >> (k - 1 - f)) & 1 else -1.0 for f in range(k)] for i in range(2**k)])
+        # Corner i's level of each factor, -1 (first) or +1 (second), as itertools.product orders the corners.
+        signs = np.array(list(itertools.product((-1.0, 1.0), repeat=k)))
         lines += [
             "",
             f"Main effects, percentage points of success rate (second level minus first, over the {2**k} cells):",
             "",
         ]
         for f, name in enumerate(names):
-            weights = signs[:, f] / 2 ** (k - 1)
-            value = float(contrast(weights)(*samples))
-            interval = bootstrap_interval(samples, contrast(weights))
-            lines.append(f"- {name} ({factors[name][0]} -> {factors[name][1]}): {_fmt(value, *interval, 1, True)}")
+            effect = _effect(samples, functools.partial(_weighted, weights=signs[:, f] / 2 ** (k - 1)))
+            lines.append(f"- {name} ({factors[name][0]} -> {factors[name][1]}): {_fmt(*effect, 1, True)}")
         lines += ["", "Two-factor interactions (the change in the first factor's effect when the second changes), pp:", ""]
-        for f in range(k):
-            for g in range(f + 1, k):
-                weights = signs[:, f] * signs[:, g] / 2 ** (k - 2)
-                value = float(contrast(weights)(*samples))
-                low, high = bootstrap_interval(samples, contrast(weights))
-                clear = " (its interval excludes 0)" if low > 0 or high < 0 else ""
-                lines.append(f"- {names[f]} x {names[g]}: {_fmt(value, low, high, 1, True)}{clear}")
+        for f, g in itertools.combinations(range(k), 2):
+            value, low, high = _effect(samples, functools.partial(_weighted, weights=signs[:, f] * signs[:, g] / 2 ** (k - 2)))
+            clear = " (its interval excludes 0)" if low > 0 or high < 0 else ""
+            lines.append(f"- {names[f]} x {names[g]}: {_fmt(value, low, high, 1, True)}{clear}")
     if study.contrasts:
         lines += ["", contrasts_section(study, last)]
     return "\n".join(lines)
 
 
-def _success_over_seeds(study: Study, item: str, last: int) -> np.ndarray:
-    """The paper's metric of every finished seed of a contrast item's runs."""
-    group, variant = study.contrast_runs(item)
-    runs = study.group_runs_of(group, variants=[variant])[0].get(variant, {})
-    return np.array([run_metrics(runs[seed], last)["success"] for seed in sorted(runs)])
-
-
 def contrasts_section(study: Study, last: int = 5) -> str:
     """The declared contrasts: ours minus the baseline in the paper's metric, with the bootstrap interval over seeds."""
-
-    def diff(a: np.ndarray, b: np.ndarray, axis: int = -1) -> np.ndarray:
-        return 100 * (np.mean(a, axis=axis) - np.mean(b, axis=axis))
-
     lines = ["Contrasts, percentage points of success rate [95 % bootstrap interval over seeds]:", ""]
     for ours, other in study.contrasts:
-        a, b = _success_over_seeds(study, ours, last), _success_over_seeds(study, other, last)
-        text = _fmt(float(diff(a, b)), *bootstrap_interval([a, b], diff), 1, True) if len(a) and len(b) else "not yet"
+        a, b = (_metrics(_variant_runs(study, *study.contrast_runs(item)), last)["success"] for item in (ours, other))
+        text = _fmt(*_effect([a, b], _diff), 1, True) if len(a) and len(b) else "not yet"
         lines.append(f"- {ours} minus {other}: {text}")
     return "\n".join(lines)
 
 
 def plot_cells(study: Study, out: Path) -> Path | None:
     """Every group of a factorial study: the mean over its seeds (no bands: a dozen lines)."""
-    curves: dict[str, list[dict[str, np.ndarray]]] = {}
-    for group in study.groups:
-        name = str(group.get("name", group["task"]))
-        (variant,) = study.group_variants(name)
-        runs = study.group_runs_of(name)[0].get(variant, {})
-        if runs:
-            curves[name] = [runs[seed] for seed in sorted(runs)]
+    curves = {name: [runs[seed] for seed in sorted(runs)] for name, _, runs in _cells(study) if runs}
     return plot_curves(study, curves, f"{study.name}: mean over seeds", out / "cells.png", bands=False)
 
 
@@ -416,22 +393,19 @@ def report(study: Study, last: int = 5) -> str:
     Writes ``<results>/summary.md`` and returns its text.
     """
     study.results.mkdir(parents=True, exist_ok=True)
-    groups: dict[str, tuple[str, int]] = {}
-    for cell in study.cells():
-        groups.setdefault(cell.group, (cell.task, cell.epochs))
     parts = []
-    if study.factors:
+    if study.factors:  # its report has the contrasts
         parts.append(factorial_report(study, last))
         figure = plot_cells(study, study.results)
         if figure is not None:
             parts.append(f"![learning curves]({figure.name})")
-        groups = {}
-    for group, (task, epochs) in groups.items():
-        table, _ = group_table(study, group, task, epochs, last)
-        figure = plot_group(study, group, task, epochs, study.results)
-        parts.append(table + (f"\n\n![{group}]({figure.name})" if figure else ""))
-    if study.contrasts and not study.factors:
-        parts.append(contrasts_section(study, last))
+    else:
+        for group, (task, epochs) in _groups(study).items():
+            table, _ = group_table(study, group, task, epochs, last)
+            figure = plot_group(study, group, task, epochs, study.results)
+            parts.append(table + (f"\n\n![{group}]({figure.name})" if figure else ""))
+        if study.contrasts:
+            parts.append(contrasts_section(study, last))
     compute = compute_table(study)
     if compute:
         parts.append("Compute per run (one torch thread each; machines differ about 3x, so the matmul speed):\n\n" + compute)
@@ -454,7 +428,7 @@ def update_docs(study: Study, text: str, docs: Path) -> None:
 
 def readme_table(study: Study, last: int = 5) -> str:
     """The table of the study's first group alone (its header and rows), as the README shows it."""
-    group, (task, epochs) = next(iter({cell.group: (cell.task, cell.epochs) for cell in study.cells()}.items()))
+    group, (task, epochs) = next(iter(_groups(study).items()))
     table, _ = group_table(study, group, task, epochs, last)
     return "\n".join(line for line in table.splitlines() if line.startswith("|"))
 

@@ -3,28 +3,22 @@ The queue of a study's runs: one row per run in a SQL database, claimed and kept
 
 Any SQLAlchemy URL works: ``sqlite:///runs/studies/<study>/study.db`` on one machine, or
 ``postgresql://user@host/db`` (the ``cluster`` extra brings the psycopg driver) for several. Every
-rule that keeps a run from being lost or trained twice is one statement that the database applies
-atomically, never a read followed by a write:
+rule that keeps a run from being lost or trained twice is one atomic statement, never a read then a write:
 
-- **Enqueue.** A run's row is inserted under its primary key (study, run key) or not at all: two
-  ``run`` commands started together queue each run once, and a row's key is never rewritten.
-- **Claim.** A worker takes the first waiting run in the study's order by moving its row from
-  ``waiting`` to ``running`` while its claim counter still has the value it read; the new value is
-  the worker's token. Of two workers that read the same row, one update matches and the other
-  takes the next row. At most one live claim per run follows.
-- **Beat.** A worker's beat updates its row only while the token is still its own. A beat that
-  matches nothing means the run was taken from it; a worker that cannot beat for ``grace -
-  heartbeat`` seconds (a database outage, a network partition) gives the run up as well: either
-  way it stops the training process, before anyone else may have claimed the run.
+- **Enqueue.** A row is inserted under its primary key (study, run key) or not at all: each run is queued once.
+- **Claim.** A worker moves the first waiting row in the study's order to ``running`` while its claim
+  counter still has the value it read; the new value is the worker's token. Of two workers that read
+  the same row, one update matches and the other takes the next row.
+- **Beat.** A beat updates the row only while the token is still the worker's. A beat that matches
+  nothing, or ``grace - heartbeat`` seconds without one getting through, makes the worker stop the
+  training before anyone else may have claimed the run.
 - **Reap.** A running row whose last beat is older than the grace period goes back to ``waiting``
-  (or to ``failed`` after ``max_attempts`` claims), in its place in the study's order.
-- **Complete.** Only the token holder's update marks a run complete, and only after that update
-  matches does the worker copy the run's results: they are written once, by the worker that held
-  the run.
+  (``failed`` after ``max_attempts`` claims), in its place in the study's order.
+- **Complete.** Only the token holder's update marks a run complete; only after it matches does the
+  worker copy the run's results, so they are written once.
 
-Times are the database server's clock, so that machines whose clocks differ agree on what is stale.
-The heartbeat and grace settings are stored with the study when it is first opened and read by every
-worker; opening it with other values is refused.
+Times are the database server's clock, so machines whose clocks differ agree on what is stale. The
+heartbeat and grace are stored with the study when it is first opened; opening it with others is refused.
 """
 
 from __future__ import annotations
@@ -66,8 +60,10 @@ RUNS = sa.Table(
     sa.Column("value", sa.Float),
     sa.Column("note", sa.Text),
 )
-STATES = ("waiting", "running", "complete", "failed")
 DEFAULT_HEARTBEAT, DEFAULT_GRACE_BEATS, DEFAULT_MAX_ATTEMPTS = 60.0, 5, 6
+CONNECT_ARGS: dict[str, dict[str, Any]] = {"sqlite": {"timeout": 60}, "postgresql": {"connect_timeout": 10}}
+#: The database server's clock in seconds since the epoch, per dialect.
+SERVER_CLOCKS = {"postgresql": "extract(epoch from clock_timestamp())", "sqlite": "((julianday('now') - 2440587.5) * 86400.0)"}
 
 
 def _clock() -> float:
@@ -90,29 +86,21 @@ class Claim:
 
 class RunQueue:
     """
-    One study's runs on a SQL database (see the module docstring for the rules).
+    One study's runs on a SQL database (the module docstring has the rules).
 
     :param url: SQLAlchemy URL of the database.
     :param study: The study's name (several studies can share a database).
     :param heartbeat: Seconds between a worker's beats; None: the stored value (60 for a new study).
-    :param grace: Seconds without a beat after which a run is given to another worker; None: the stored
-        value (5 heartbeats for a new study). At least two heartbeats.
-    :param max_attempts: Claims of one run before it is failed instead of queued again (a run that
-        kills its worker every time does not loop for ever); None: the stored value.
+    :param grace: Seconds without a beat before a run goes to another worker, at least two heartbeats;
+        None: the stored value (5 heartbeats for a new study).
+    :param max_attempts: Claims of one run before it is failed, not queued again; None: the stored value.
     """
 
     def __init__(
-        self,
-        url: str,
-        study: str,
-        heartbeat: float | None = None,
-        grace: float | None = None,
-        max_attempts: int | None = None,
+        self, url: str, study: str, heartbeat: float | None = None, grace: float | None = None, max_attempts: int | None = None
     ) -> None:
         # sqlite: wait for the other writers' locks; PostgreSQL: give up a connection attempt after 10 s.
-        connect_args: dict[str, Any] = {"timeout": 60} if url.startswith("sqlite") else {}
-        if url.startswith("postgresql"):
-            connect_args = {"connect_timeout": 10}
+        connect_args = CONNECT_ARGS.get(url.split(":", 1)[0].split("+", 1)[0], {})
         try:
             self.engine = sa.create_engine(url, connect_args=connect_args, pool_pre_ping=True)
         except ModuleNotFoundError as error:
@@ -123,8 +111,6 @@ class RunQueue:
         self.study = study
         self._create_tables()
         self.heartbeat, self.grace, self.max_attempts = self._settings(heartbeat, grace, max_attempts)
-
-    # ------------------------------------------------------------------ set-up
 
     def _create_tables(self) -> None:
         for attempt in range(5):  # two processes creating the tables at once: one of them loses and retries
@@ -181,18 +167,12 @@ class RunQueue:
             return False
 
     def _now(self) -> Any:
-        """The database server's clock, in seconds since the epoch (an SQL expression)."""
-        dialect = self.engine.dialect.name
-        if dialect == "postgresql":
-            return sa.literal_column("extract(epoch from clock_timestamp())", sa.Float)
-        if dialect == "sqlite":
-            return sa.literal_column("((julianday('now') - 2440587.5) * 86400.0)", sa.Float)
-        return sa.literal(time.time(), sa.Float)
+        """The database server's clock, in seconds since the epoch (an SQL expression); this machine's elsewhere."""
+        clock = SERVER_CLOCKS.get(self.engine.dialect.name)
+        return sa.literal_column(clock, sa.Float) if clock else sa.literal(time.time(), sa.Float)
 
     def _this_study(self) -> Any:
         return RUNS.c.study == self.study
-
-    # ------------------------------------------------------------------ the queue
 
     def enqueue(self, keys: Sequence[str], ranks: dict[str, int]) -> list[str]:
         """
@@ -239,25 +219,23 @@ class RunQueue:
                     return Claim(row.key, row.claim + 1)
             # another worker took it between the read and the update: try the next one
 
-    def _held(self, claim: Claim) -> Any:
-        return sa.update(RUNS).where(
-            self._this_study(), RUNS.c.key == claim.key, RUNS.c.claim == claim.token, RUNS.c.state == "running"
-        )
+    def _update_held(self, claim: Claim, **values: Any) -> bool:
+        """Set ``values`` in the run's row if ``claim`` still holds it; whether it did. One atomic statement."""
+        held = (RUNS.c.key == claim.key, RUNS.c.claim == claim.token, RUNS.c.state == "running")
+        with self.engine.begin() as connection:
+            return connection.execute(sa.update(RUNS).where(self._this_study(), *held).values(**values)).rowcount == 1
 
     def beat(self, claim: Claim) -> bool:
         """Record that the holder of ``claim`` is alive; False when the run is no longer its own."""
-        with self.engine.begin() as connection:
-            return connection.execute(self._held(claim).values(beat_at=self._now())).rowcount == 1
+        return self._update_held(claim, beat_at=self._now())
 
     def complete(self, claim: Claim, value: float) -> bool:
         """Mark the run complete if ``claim`` still holds it; whether it did (only then may its results be written)."""
-        with self.engine.begin() as connection:
-            return connection.execute(self._held(claim).values(state="complete", value=value, owner=None)).rowcount == 1
+        return self._update_held(claim, state="complete", value=value, owner=None)
 
     def fail(self, claim: Claim, note: str) -> bool:
         """Mark the run failed (not queued again until ``enqueue``) if ``claim`` still holds it."""
-        with self.engine.begin() as connection:
-            return connection.execute(self._held(claim).values(state="failed", note=note[-2000:], owner=None)).rowcount == 1
+        return self._update_held(claim, state="failed", note=note[-2000:], owner=None)
 
     def reap(self) -> int:
         """Queue again (or fail, past ``max_attempts``) every run whose holder stopped beating; how many."""
@@ -272,19 +250,13 @@ class RunQueue:
         """Every run's row, by key, without creating anything (``status`` before any ``run`` stores no settings)."""
         engine = sa.create_engine(url)
         try:
-            if not sa.inspect(engine).has_table(RUNS.name):
-                return {}
-            with engine.connect() as connection:
-                rows = connection.execute(sa.select(RUNS).where(RUNS.c.study == study)).mappings().all()
-            return {row["key"]: dict(row) for row in rows}
+            return _rows(engine, study) if sa.inspect(engine).has_table(RUNS.name) else {}
         finally:
             engine.dispose()
 
     def rows(self) -> dict[str, dict[str, Any]]:
         """Every run's row, by key."""
-        with self.engine.connect() as connection:
-            rows = connection.execute(sa.select(RUNS).where(self._this_study())).mappings().all()
-        return {row["key"]: dict(row) for row in rows}
+        return _rows(self.engine, self.study)
 
     def count(self, *states: str, keys: Sequence[str] | None = None) -> int:
         """How many runs (of ``keys``, if given) are in one of ``states``."""
@@ -295,14 +267,19 @@ class RunQueue:
             return int(connection.execute(query).scalar_one())
 
 
+def _rows(engine: sa.Engine, study: str) -> dict[str, dict[str, Any]]:
+    with engine.connect() as connection:
+        rows = connection.execute(sa.select(RUNS).where(RUNS.c.study == study)).mappings().all()
+    return {row["key"]: dict(row) for row in rows}
+
+
 class Heartbeat:
     """
     Beats for a claim in a thread; ``lost()`` says, at any time, whether the holder must give the run up.
 
-    Lost: a beat matched nothing (the run was reaped, and may be claimed elsewhere), or no beat has
-    got through for ``grace - heartbeat`` seconds, so that the training stops before the others may
-    reap the run. The deadline is checked by whoever calls ``lost()``, so a beat that hangs on an
-    unreachable database does not delay it.
+    Lost: a beat matched nothing (the run was reaped), or none got through for ``grace - heartbeat``
+    seconds, so the training stops before others may reap the run. ``lost()`` checks the deadline
+    itself, so a beat hanging on an unreachable database does not delay it.
     """
 
     def __init__(self, queue: RunQueue, claim: Claim) -> None:
@@ -326,12 +303,10 @@ class Heartbeat:
 
     def lost(self) -> str | None:
         """Why the run must be given up, or None while it is still this worker's."""
-        if self._taken is not None:
-            return self._taken
         silent = _clock() - self.last_ok
-        if silent >= self.queue.grace - self.queue.heartbeat:
+        if self._taken is None and silent >= self.queue.grace - self.queue.heartbeat:
             return f"no beat got through to the database for {silent:.0f} s"
-        return None
+        return self._taken
 
     def stop(self) -> None:
         self._done.set()

@@ -1,15 +1,15 @@
 """
 One run of an experiment: the variants, the run folder, rl_zoo3's ``train`` in a child process, its epochs.
 
-Every run, a study's or a comparison's, is ``python -m sb3_conther train`` (rl_zoo3 with the plugin)
-with ``<hyperparams>/<variant>.yml``, the paper's epoch protocol (``EpochEvalCallback`` checkpointing
-into ``<folder>/checkpoints``) and one torch thread, in ``<group folder>/<variant>/seed_<s>``. A run
-that finished is kept; a partial one continues from its last epoch checkpoint in a new rl_zoo3 run
-folder, with the epochs an uninterrupted run gives.
+Every run, a study's or a comparison's, is ``python -m sb3_conther train`` with ``<hyperparams>/<variant>.yml``
+and the paper's epoch protocol (``EpochEvalCallback`` checkpointing into ``<folder>/checkpoints``), in
+``<group folder>/<variant>/seed_<s>``. A finished run is kept; a partial one continues from its last epoch
+checkpoint in a new rl_zoo3 run folder, with the epochs an uninterrupted run gives.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 import subprocess
@@ -75,9 +75,7 @@ def read_epochs(path: Path) -> dict[str, np.ndarray]:
     """An ``epochs.csv`` as one array per column (empty for a file with no epoch yet)."""
     with open(path, newline="") as file:
         rows = list(csv.DictReader(file))
-    if not rows:
-        return {}
-    return {key: np.array([float(row[key]) for row in rows]) for key in rows[0]}
+    return {key: np.array([float(row[key]) for row in rows]) for key in rows[0]} if rows else {}
 
 
 def complete(values: dict[str, np.ndarray], epochs: int, stop_when_solved: int | None = None) -> bool:
@@ -121,6 +119,12 @@ class Run:
     #: In the foreground, with rl_zoo3's progress bar, instead of into ``train.log``.
     progress: bool = False
 
+    def _zoo(self, command: str, folder: Path, *options: str) -> list[str]:
+        """rl_zoo3's ``command`` (with sb3_conther registered) for this run in ``folder``, with its env settings."""
+        env_kwargs = ["--env-kwargs", *(f"{key}:{value!r}" for key, value in self.env_kwargs)] if self.env_kwargs else []
+        zoo = [sys.executable, *ZOO_LAUNCHER, command, "--algo", self.algo, "--env", self.task, "-f", str(folder)]
+        return [*zoo, "--seed", str(self.seed), *options, *env_kwargs]
+
     def zoo_command(self, folder: Path) -> list[str]:
         callback = (
             f"[{{'sb3_conther.EpochEvalCallback': dict(episodes_per_epoch={self.episodes_per_epoch}, "
@@ -128,16 +132,10 @@ class Run:
             f"stop_when_solved={self.stop_when_solved})}}]"
         )
         n_timesteps = self.epochs * self.episodes_per_epoch * episode_steps(self.task)
-        command = [sys.executable, *ZOO_LAUNCHER, "train", "--algo", self.algo, "--env", self.task]
-        command += ["-conf", str(self.hyperparams / f"{self.variant}.yml"), "-f", str(folder), "--seed", str(self.seed)]
-        command += ["-n", str(n_timesteps), "--num-threads", str(self.threads), "--eval-freq", "-1"]
+        options = ["-conf", str(self.hyperparams / f"{self.variant}.yml"), "-n", str(n_timesteps)]
+        options += ["--num-threads", str(self.threads), "--eval-freq", "-1", *(["--progress"] if self.progress else [])]
         # --verbose 0: the epoch lines of EpochEvalCallback (and the progress bar) instead of SB3's log tables
-        command += ["--verbose", "0", "--hyperparams", f"callback:{callback}", *self.overrides]
-        command += ["--env-kwargs", *self.env_kwargs_args()] if self.env_kwargs else []
-        return command + (["--progress"] if self.progress else [])
-
-    def env_kwargs_args(self) -> list[str]:
-        return [f"{key}:{value!r}" for key, value in self.env_kwargs]
+        return self._zoo("train", folder, *options, "--verbose", "0", "--hyperparams", f"callback:{callback}", *self.overrides)
 
     def train(self, folder: Path, should_stop: Callable[[], str | None] | None = None) -> str:
         """
@@ -154,22 +152,17 @@ class Run:
         # The run exits when this process dies (zoo.exit_with_parent): a killed comparison or study
         # worker leaves no run training on its own, so whoever resumes it is the only one writing.
         env["SB3_CONTHER_PARENT_PID"] = str(os.getpid())
-        if self.progress:
-            returncode = _wait(subprocess.Popen(self.zoo_command(folder), env=env), should_stop)
-        else:
-            with open(folder / "train.log", "a") as log:
-                process = subprocess.Popen(self.zoo_command(folder), env=env, stdout=log, stderr=subprocess.STDOUT)
-                returncode = _wait(process, should_stop)
+        with contextlib.nullcontext() if self.progress else open(folder / "train.log", "a") as log:
+            stderr = None if log is None else subprocess.STDOUT
+            returncode = _wait(subprocess.Popen(self.zoo_command(folder), env=env, stdout=log, stderr=stderr), should_stop)
         if returncode != 0:
             raise RuntimeError(f"{name} failed (exit {returncode}); see {folder / 'train.log'}")
         return f"{name}: trained"
 
     def record_video(self, folder: Path, steps: int, videos: Path) -> Path:
         """Film ``steps`` steps of the final policy into ``videos`` (rl_zoo3's record_video, deterministic, offscreen)."""
-        command = [sys.executable, *ZOO_LAUNCHER, "record_video", "--algo", self.algo, "--env", self.task, "-f", str(folder)]
         # --no-render: the recorder renders each frame itself; rl_zoo3's extra render() would double the cost.
-        command += ["-n", str(steps), "--seed", str(self.seed), "-o", str(videos), "--no-render"]
-        command += ["--env-kwargs", *self.env_kwargs_args()] if self.env_kwargs else []
+        command = self._zoo("record_video", folder, "-n", str(steps), "-o", str(videos), "--no-render")
         # MuJoCo needs an offscreen OpenGL without a display (EGL by default; MUJOCO_GL=osmesa also works).
         env = {**os.environ, "OMP_NUM_THREADS": str(self.threads)}
         if not (env.get("DISPLAY") or env.get("WAYLAND_DISPLAY")):

@@ -6,42 +6,38 @@
     python -m sb3_conther.study status studies/reach.yml
     python -m sb3_conther.study report studies/reach.yml --docs docs/results.md
 
-A study file (``studies/*.yml``) names its runs; ``run`` queues every one of them that has not finished
-(not complete in the queue, and no CSV with all its epochs in the results), or those that ``--only``
-selects, and starts workers that take runs from the queue in the study's order. Each run is one
-rl_zoo3's ``train`` (``python -m sb3_conther``) through :class:`sb3_conther.experiments.runs.Run`, in
-``<runs>/<study>/<group>/<variant>/seed_<s>``, checkpointed at every epoch end; when it finishes, its
-``epochs.csv`` is copied to ``<results>/<group>/<variant>/seed_<s>.csv`` (with a small ``.json`` of its
-compute), the files a study keeps in git.
+``run`` queues the runs of a study file (``studies/*.yml``; or those ``--only`` selects) that have not
+finished, in the queue or in the results, and starts workers that take them in the study's order. Each
+trains (:class:`~sb3_conther.experiments.runs.Run`) in ``<runs>/<study>/<group>/<variant>/seed_<s>``,
+checkpointed at every epoch end; once finished, its ``epochs.csv`` is copied to
+``<results>/<group>/<variant>/seed_<s>.csv`` with a ``.json`` of its compute: the files a study keeps in git.
 
-The queue (:mod:`sb3_conther.experiments.run_queue`) is a table in any database SQLAlchemy reaches: by default
-``sqlite:///<runs>/<study>/study.db``; for several machines a PostgreSQL server they all reach
-(``pip install 'sb3-conther[cluster]'``). Claims, beats, the reaping of dead workers' runs and
-completion are single atomic statements: no run is queued twice, taken by two workers, or written
-into the results by a worker that no longer holds it. A worker that dies stops beating; once its beat
-is older than the grace period, the next worker to look puts the run back in its place in the queue,
-and whoever takes it continues from its last epoch checkpoint: with the run folders on a shared file
-system from any machine, else on the same one (elsewhere it starts again from epoch 1). The training
-process exits when its worker dies (:func:`sb3_conther.zoo.exit_with_parent`), and is stopped when
-its worker loses the run or cannot reach the database for ``grace - heartbeat`` seconds.
+The queue (:mod:`~sb3_conther.experiments.run_queue`) is sqlite in ``<runs>/<study>`` by default, or a
+PostgreSQL server several machines reach (``pip install 'sb3-conther[cluster]'``). A dead worker's run
+goes back to its place in the queue once its beat is older than the grace period, and continues from its
+last epoch checkpoint (on any machine, with the run folders on a shared file system). The training
+process ends with its worker (:func:`sb3_conther.zoo.exit_with_parent`), and is stopped when its
+worker loses the run or cannot reach the database for ``grace - heartbeat`` seconds.
 
-``report`` (:mod:`sb3_conther.experiments.report`) reads the committed CSVs alone and writes, per
-group, the table (mean and 95 % percentile-bootstrap intervals over seeds) and the learning curves,
-or for a study with ``factors`` its cells, main effects, interactions and contrasts; ``--docs`` also
-rewrites the study's block in a Markdown file, so that the published tables are the recomputed ones.
+``report`` (:mod:`~sb3_conther.experiments.report`) recomputes each group's table and figure (a factorial
+study's cells, effects and contrasts) from the committed CSVs alone; ``--docs`` also rewrites the study's
+block in a Markdown file, so that the published tables are the recomputed ones.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from fnmatch import fnmatchcase
+from itertools import product
 from pathlib import Path
 from typing import Any
 
@@ -61,19 +57,6 @@ from sb3_conther.protocol.checkpoint import latest_checkpoint
 
 #: Algorithm per variant where it is not CONTHER (the paper's actor loss).
 VARIANT_ALGOS = {key: variant.algo for key, variant in VARIANTS.items() if variant.algo != "conther"}
-STUDY_KEYS = {
-    "study",
-    "results",
-    "epochs",
-    "episodes_per_epoch",
-    "eval_episodes",
-    "hyperparams",
-    "overrides",
-    "groups",
-    "factors",
-    "contrasts",
-    "stop_when_solved",
-}
 GROUP_KEYS = {"name", "task", "variants", "seeds", "env_kwargs", "epochs", "algo", "overrides", "reuse", "levels"}
 
 
@@ -117,9 +100,9 @@ class Study:
     #: A run ends once final-step success has been 1.0 for this many epochs in a row (None: every epoch).
     stop_when_solved: int | None = None
 
-    def group_runs(self, runs: Path, group: str) -> Path:
-        """The folder of a group's run folders, ``<runs>/<study>/<group>``."""
-        return runs / self.name / group
+    def run_folder(self, runs: Path, cell: Cell) -> Path:
+        """Where ``cell`` trains: ``<runs>/<study>/<group>/<variant>/seed_<s>``."""
+        return runner.run_dir(runs / self.name / cell.group, cell.variant, cell.seed)
 
     def run(self, cell: Cell, threads: int = 1, progress: bool = False) -> Run:
         """The training process of ``cell`` under this study's protocol."""
@@ -130,6 +113,10 @@ class Study:
     def group_results(self, group: str) -> Path:
         """The folder of a group's CSVs: ``<results>/<group>``, or the other study's folder it reuses."""
         return self.reused.get(group, self.results / group)
+
+    def results_csv(self, cell: Cell) -> Path:
+        """Where ``cell``'s epochs CSV is kept in the results (the files in git)."""
+        return self.group_results(cell.group) / cell.variant / f"seed_{cell.seed}.csv"
 
     @classmethod
     def load(cls, path: str | Path) -> Study:
@@ -155,51 +142,44 @@ class Study:
             root = path.resolve().parent.parent  # studies/<file> -> the checkout; relative paths start there
             if (root / "__init__.py").is_file():
                 root = Path.cwd()  # the installed package's own copy, given by its path: never write into it
-        hyperparams = Path(spec.get("hyperparams", HYPERPARAMS))
+        # Relative paths start at root (joined to root, an absolute path stays as it is).
         study = cls(
             name=str(spec["study"]),
-            results=Path(spec["results"]) if Path(spec["results"]).is_absolute() else root / spec["results"],
+            results=root / spec["results"],
             groups=list(spec["groups"]),
             epochs=spec.get("epochs"),
             episodes_per_epoch=int(spec.get("episodes_per_epoch", 50)),
             eval_episodes=int(spec.get("eval_episodes", 10)),
-            hyperparams=hyperparams if hyperparams.is_absolute() else root / hyperparams,
+            hyperparams=root / spec.get("hyperparams", HYPERPARAMS),
             overrides=[str(item) for item in spec.get("overrides", [])],
             factors={str(name): [str(level) for level in levels] for name, levels in (spec.get("factors") or {}).items()},
             stop_when_solved=spec.get("stop_when_solved"),
         )
         for group in study.groups:
             if isinstance(group, dict) and group.get("reuse"):
-                folder = Path(str(group["reuse"]))
-                study.reused[str(group.get("name", group.get("task")))] = folder if folder.is_absolute() else root / folder
+                study.reused[str(group.get("name", group.get("task")))] = root / str(group["reuse"])
         study.cells()  # checks the groups
-        study.contrasts = study._checked_contrasts(spec.get("contrasts") or [], path)
-        return study
-
-    def _checked_contrasts(self, contrasts: Any, path: Path) -> list[tuple[str, str]]:
-        runs = {(cell.group, cell.variant) for cell in self.cells()}
-        groups = {group for group, _ in runs}
-        checked = []
-        for pair in contrasts:
+        for pair in spec.get("contrasts") or []:
             if not (isinstance(pair, list) and len(pair) == 2):
                 raise ValueError(f"{path}: a contrast is a pair [ours, baseline] of groups or group/variant; got {pair!r}")
             for item in map(str, pair):
-                group, _, variant = item.partition("/")
-                variants = sorted(v for g, v in runs if g == group)
-                if group not in groups or (variant and variant not in variants) or (not variant and len(variants) != 1):
-                    raise ValueError(
-                        f"{path}: contrast item {item!r} names no run set: give a group with one variant, or "
-                        f"<group>/<variant>, from groups {sorted(groups)}"
-                    )
-            checked.append((str(pair[0]), str(pair[1])))
-        return checked
+                try:
+                    study.contrast_runs(item)
+                except ValueError as error:
+                    raise ValueError(f"{path}: {error}") from None
+            study.contrasts.append((str(pair[0]), str(pair[1])))
+        return study
 
     def contrast_runs(self, item: str) -> tuple[str, str]:
         """The (group, variant) a contrast item names: ``<group>/<variant>``, or a group of one variant."""
         group, _, variant = item.partition("/")
-        if not variant:
-            (variant,) = {cell.variant for cell in self.cells() if cell.group == group}
-        return group, variant
+        variants = self.group_variants(group)
+        if variant not in variants if variant else len(variants) != 1:
+            raise ValueError(
+                f"contrast item {item!r} names no run set: give a group with one variant, or "
+                f"<group>/<variant>, from groups {sorted({cell.group for cell in self.cells()})}"
+            )
+        return group, variant or variants[0]
 
     def group_epochs(self, group: str) -> int:
         """The epochs of a group's runs."""
@@ -212,15 +192,11 @@ class Study:
     def group_runs_of(self, group: str, epochs: int | None = None, variants: Sequence[str] | None = None) -> Any:
         """:func:`read_results` of the group's declared variants (or ``variants``) and seeds, under the study's rules."""
         declared = [cell for cell in self.cells() if cell.group == group]
-        return read_results(
-            self.group_results(group),
-            epochs or declared[0].epochs,
-            variants or self.group_variants(group),
-            self.stop_when_solved,
-            sorted({cell.seed for cell in declared}),
-        )
+        seeds, variants = sorted({cell.seed for cell in declared}), variants or self.group_variants(group)
+        return read_results(self.group_results(group), epochs or declared[0].epochs, variants, self.stop_when_solved, seeds)
 
     def cells(self) -> list[Cell]:
+        """Every run the groups declare, checked, seed-major: each group's first seeds, then the next."""
         ranked: list[tuple[int, Cell]] = []
         for index, group in enumerate(self.groups):
             where = f"study {self.name}, group {index + 1}"
@@ -229,7 +205,7 @@ class Study:
             unknown = set(group) - GROUP_KEYS
             if unknown:
                 raise ValueError(f"{where}: unknown keys {sorted(unknown)}; a group has {sorted(GROUP_KEYS)}")
-            task = str(group["task"])
+            task, name = str(group["task"]), str(group.get("name", group["task"]))
             epochs = group.get("epochs", self.epochs) or runner.PAPER_EPOCHS.get(task, 20)
             env_kwargs = tuple(sorted((group.get("env_kwargs") or {}).items()))
             overrides = group.get("overrides") or []
@@ -255,26 +231,24 @@ class Study:
                 if not (self.hyperparams / f"{variant}.yml").is_file():
                     found = sorted(p.stem for p in self.hyperparams.glob("*.yml"))
                     raise ValueError(f"{where}: no hyperparams/{variant}.yml for variant '{variant}'; variants: {found}")
-            # Seed-major: the queue runs every variant at a seed before the next seed, so that a study
-            # stopped part-way compares all its variants on the same seeds (in the file's variant order).
-            for rank, seed in enumerate(group.get("seeds", [0, 1, 2])):
-                for variant in variants:
-                    algo = str(group.get("algo", VARIANT_ALGOS.get(variant, "conther")))
-                    name = str(group.get("name", task))
-                    cell = Cell(name, task, variant, int(seed), algo, int(epochs), env_kwargs, tuple(overrides))
-                    ranked.append((rank, cell))
-        # Seed-major across groups too (each group's n-th seed, then the next): a study stopped part-way
-        # has every group at its first seeds. The sort is stable: groups and variants keep the file's order.
-        ranked.sort(key=lambda item: item[0])
-        cells = [cell for _, cell in ranked]
-        keys = [cell.key for cell in cells]
-        repeated = sorted({key for key in keys if keys.count(key) > 1})
+            # Seed-major: every variant at a seed before the next seed (in the file's variant order), so that a
+            # study stopped part-way compares all its variants on the same seeds.
+            for (rank, seed), variant in product(enumerate(group.get("seeds", [0, 1, 2])), variants):
+                algo = str(group.get("algo", VARIANT_ALGOS.get(variant, "conther")))
+                ranked.append((rank, Cell(name, task, variant, int(seed), algo, int(epochs), env_kwargs, tuple(overrides))))
+        # Seed-major across groups too; the sort is stable: groups and variants keep the file's order.
+        cells = [cell for _, cell in sorted(ranked, key=lambda item: item[0])]
+        repeated = sorted(key for key, count in Counter(cell.key for cell in cells).items() if count > 1)
         if repeated:
             raise ValueError(
                 f"study {self.name}: runs {repeated} are declared twice; give groups of the same task with "
                 "different env settings their own 'name'"
             )
         return cells
+
+
+#: A study file's keys: :class:`Study`'s fields, ``study`` for its name (``reused`` comes from the groups).
+STUDY_KEYS = {"study", *(f.name for f in fields(Study))} - {"name", "reused"}
 
 
 def default_storage(study: Study, runs: Path) -> str:
@@ -288,14 +262,9 @@ def open_queue(study: Study, storage: str, heartbeat: float | None = None, grace
     return RunQueue(storage, study.name, heartbeat, grace)
 
 
-def committed_csv(study: Study, cell: Cell) -> Path:
-    """Where ``cell``'s epochs CSV is kept in the study's results, or in those of the study it reuses (the files in git)."""
-    return study.group_results(cell.group) / cell.variant / f"seed_{cell.seed}.csv"
-
-
 def committed(study: Study, cell: Cell) -> bool:
     """Whether the results already hold every epoch of ``cell``: the run is done, wherever it ran."""
-    path = committed_csv(study, cell)
+    path = study.results_csv(cell)
     return path.is_file() and runner.complete(runner.read_epochs(path), cell.epochs, study.stop_when_solved)
 
 
@@ -318,9 +287,8 @@ def enqueue(study: Study, queue: RunQueue, only: Sequence[str] | None = None) ->
     """
     Queue every run (of those ``only`` selects) that is neither finished nor in the queue; return their keys.
 
-    A run is finished when the queue has it complete or when the study's results already hold all its
-    epochs: a checkout whose run folders and queue are gone (a new machine) queues only what its CSVs
-    lack. Runs another study holds (``reuse``) are never queued; a failed run is queued again.
+    A run is finished when the results hold all its epochs: a new machine queues only what the CSVs lack.
+    Runs another study holds (``reuse``) are never queued; failed runs are queued again.
     """
     ranks = {cell.key: rank for rank, cell in enumerate(study.cells())}
     wanted = [cell.key for cell in select(study, only) if cell.group not in study.reused and not committed(study, cell)]
@@ -350,8 +318,7 @@ def run_cell(
     """
     Train (or continue, or keep) one run, copy its CSV into the results, return its last-5 success rate.
 
-    :param runs: The folder of the study's run folders (``--runs``): the run trains in
-        ``<runs>/<study>/<group>/<variant>/seed_<s>``.
+    :param runs: The folder of the study's run folders (``--runs``).
     :param should_stop: Polled while the run trains; a reason stops the training (``runs.RunStopped``).
     :param publish: Called with the success rate once the run has finished, before its CSV is copied into
         the results; False keeps the results as they are (a worker that no longer holds the run).
@@ -360,15 +327,15 @@ def run_cell(
     """
     if cell.group in study.reused:
         raise RuntimeError(f"{cell.key} reuses the runs in {study.reused[cell.group]}; train it in the study that holds them")
-    run = study.run(cell, threads, progress)
-    folder = runner.run_dir(study.group_runs(runs, cell.group), cell.variant, cell.seed)
+    run, folder, written = study.run(cell, threads, progress), study.run_folder(runs, cell), study.results_csv(cell)
     if committed(study, cell) and not runner.finished(folder, cell.epochs, study.stop_when_solved):
         # Queued before its CSV came in from elsewhere (another machine, a pull): the results decide.
-        value = float(np.mean(runner.read_epochs(committed_csv(study, cell))["success_rate"][-5:]))
+        value = float(np.mean(runner.read_epochs(written)["success_rate"][-5:]))
         if publish is not None:
             publish(value)
         return value
-    resumes_from = resume_epoch(folder)
+    latest = latest_checkpoint(folder / "checkpoints", verbose=0)  # the epoch it continues from: epoch_<n>, whole
+    resumes_from = int(latest.name.removeprefix("epoch_")) if latest is not None else 0
     gflops = matmul_gflops()
     start = time.perf_counter()
     message = run.train(folder, should_stop)
@@ -382,22 +349,15 @@ def run_cell(
     value = float(np.mean(values["success_rate"][-5:]))
     if publish is not None and not publish(value):
         return value
-    written = committed_csv(study, cell)
     written.parent.mkdir(parents=True, exist_ok=True)
     written.write_text(found.read_text())
     compute = written.with_suffix(".json")
     if "trained" in message or not compute.is_file():  # a kept run keeps the compute of its training
         # A resumed run's wall time covers the epochs after its checkpoint only: say how many.
-        timed = len(values["epoch"]) - resumes_from
-        info = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads}
-        compute.write_text(json.dumps({**info, "epochs": len(values["epoch"]), "epochs_timed": timed}) + "\n")
+        epochs = len(values["epoch"])
+        info = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads, "epochs": epochs}
+        compute.write_text(json.dumps({**info, "epochs_timed": epochs - resumes_from}) + "\n")
     return value
-
-
-def resume_epoch(folder: Path) -> int:
-    """The epoch a run in ``folder`` continues from: its newest whole checkpoint's, 0 without one."""
-    latest = latest_checkpoint(folder / "checkpoints", verbose=0)  # checked: epoch_<n>, whole
-    return int(latest.name.removeprefix("epoch_")) if latest is not None else 0
 
 
 def work(
@@ -412,9 +372,7 @@ def work(
     """
     Take runs (of those ``only`` selects) until none waits or runs; return how many this worker finished.
 
-    A worker with nothing to take waits while others run: one of their runs may go stale and come back.
-    While it trains a run it beats; when the run is taken from it, or its beats cannot get through,
-    it stops the training and writes nothing of that run into the results.
+    With nothing to take, a worker waits while others run: one of their runs may go stale and come back.
     """
     queue = open_queue(study, storage, heartbeat, grace)
     cells = {cell.key: cell for cell in study.cells()}
@@ -434,12 +392,11 @@ def work(
             if not idle:
                 return done
             time.sleep(poll)
-            continue
-        if claim.key not in cells:
+        elif claim.key not in cells:
             queue.fail(claim, f"the queue holds {claim.key}, which {study.name}'s study file no longer declares")
-            continue
-        print(f"[{study.name}] {claim.key}: started (claim {claim.token}, {owner})", flush=True)
-        done += _train_claimed(study, queue, claim, cells[claim.key], runs)
+        else:
+            print(f"[{study.name}] {claim.key}: started (claim {claim.token}, {owner})", flush=True)
+            done += _train_claimed(study, queue, claim, cells[claim.key], runs)
 
 
 def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs: Path) -> bool:
@@ -465,10 +422,8 @@ def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs
         print(f"[{study.name}] {claim.key}: stopped, {stopped}; nothing of it is written to the results", flush=True)
         return False
     except RuntimeError as error:
-        try:
+        with contextlib.suppress(OperationalError):  # the database is out of reach: the run is reaped and tried again
             queue.fail(claim, str(error))
-        except OperationalError:  # the database is out of reach: the run is reaped and tried again instead
-            pass
         print(f"[{study.name}] {claim.key}: failed: {error}", flush=True)
         return False
     finally:
@@ -486,22 +441,21 @@ def status(study: Study, storage: str, runs: Path | None = None) -> str:
     lines = []
     complete = 0
     for cell in study.cells():
-        row = rows.get(cell.key)
-        name = row["state"] if row is not None else "not queued"
-        if name == "running" and row is not None:
+        row = rows.get(cell.key, {"state": "not queued"})
+        name = row["state"]
+        if name == "running":
             name += f" ({row['owner']}, claim {row['claim']})"
         if not name.startswith("complete") and committed(study, cell):
             where = "in the results" if cell.group not in study.reused else f"in {study.reused[cell.group]}"
             name = f"complete (its CSV is {where}, {cell.epochs} epochs)"
-        complete += name.startswith("complete")
-        if runs is not None and not name.startswith("complete"):
-            found = runner.find_epochs(runner.run_dir(study.group_runs(runs, cell.group), cell.variant, cell.seed))
+        elif runs is not None and not name.startswith("complete"):
+            found = runner.find_epochs(study.run_folder(runs, cell))
             done = len(runner.read_epochs(found).get("epoch", [])) if found is not None else 0
             if done:  # checkpointed epochs: a stopped run continues from here
                 name += f", {done} of {cell.epochs} epochs"
+        complete += name.startswith("complete")
         lines.append(f"{cell.key}: {name}")
-    lines.append(f"{complete} of {len(study.cells())} runs finished")
-    return "\n".join(lines)
+    return "\n".join([*lines, f"{complete} of {len(lines)} runs finished"])
 
 
 def check_tasks(study: Study) -> None:
@@ -529,32 +483,27 @@ def main(argv: Sequence[str] | None = None) -> None:
         "study", type=Path, help="a study file, e.g. studies/reach.yml, or the name of one the package ships (reach)"
     )
     parser.add_argument("--runs", type=Path, default=Path("runs/studies"), help="folder of the run folders and checkpoints")
-    parser.add_argument("--storage", default=None, help="SQLAlchemy URL of the queue (default: sqlite in --runs)")
+    parser.add_argument("--storage", help="SQLAlchemy URL of the queue (default: sqlite in --runs)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="run: workers started here")
-    parser.add_argument(
-        "--heartbeat", type=float, default=None, help="seconds between a worker's beats (stored with the study; default 60)"
-    )
+    parser.add_argument("--heartbeat", type=float, help="seconds between a worker's beats (stored with the study; default 60)")
     parser.add_argument(
         "--grace",
         type=float,
-        default=None,
         help="seconds without a beat before a run goes to another worker (stored with the study; default 5 heartbeats)",
     )
-    parser.add_argument("--docs", type=Path, default=None, help="report: also rewrite the study's block in this file")
-    parser.add_argument("--readme", type=Path, default=None, help="report: also rewrite the study's table in this file")
+    parser.add_argument("--docs", type=Path, help="report: also rewrite the study's block in this file")
+    parser.add_argument("--readme", type=Path, help="report: also rewrite the study's table in this file")
     parser.add_argument(
         "--only",
         nargs="+",
         metavar="PATTERN",
-        default=None,
         help="run: queue and train only the runs whose key (<group>/<variant>/seed_<s>) matches a pattern, e.g. "
         "'*/seed_2'; work: take only those",
     )
     args = parser.parse_args(argv)
     try:
         study = Study.load(args.study)
-        if args.only:
-            select(study, args.only)
+        select(study, args.only)
     except (ValueError, FileNotFoundError) as error:
         parser.error(str(error))
     if args.command in ("run", "work"):
@@ -588,8 +537,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"starting {args.workers} workers"
     )
     worker = [sys.executable, "-m", "sb3_conther.study", "work", str(args.study), "--runs", str(args.runs)]
-    worker += ["--storage", storage]
-    worker += ["--only", *args.only] if args.only else []
+    worker += ["--storage", storage, *(["--only", *args.only] if args.only else [])]
     processes = [subprocess.Popen(worker) for _ in range(max(1, args.workers))]
     codes = [process.wait() for process in processes]
     print(report(study))

@@ -13,62 +13,44 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import (
-    DummyVecEnv,
-    VecEnv,
-    VecNormalize,
-    sync_envs_normalization,
-    unwrap_vec_normalize,
-)
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize, sync_envs_normalization, unwrap_vec_normalize
 
 from sb3_conther import legacy
 from sb3_conther.core.buffers import check_replay_buffer
 from sb3_conther.core.wrappers import ContextWindowWrapper, window_len_of
 from sb3_conther.protocol.checkpoint import EnvsNotPicklable, latest_checkpoint, load_checkpoint, save_checkpoint
 
+#: What :meth:`EpochEvalCallback.validate` measures.
+VALIDATION_METRICS = ("success_rate", "final_success_rate", "mean_reward", "mean_episode_return")
 #: Columns of ``epochs.csv``, one row per epoch.
-EPOCH_FIELDS = (
-    "epoch",
-    "timesteps",
-    "episodes",
-    "success_rate",
-    "final_success_rate",
-    "mean_reward",
-    "mean_episode_return",
-    "actor_loss",
-    "critic_loss",
-)
+EPOCH_FIELDS = ("epoch", "timesteps", "episodes", *VALIDATION_METRICS, "actor_loss", "critic_loss")
 #: The actor loss's two terms (CONTHER.train logs them as train/actor_l2 and train/actor_q), per epoch
 #: through SB3's logger only: epochs.csv keeps 0.2.0's columns, which the committed results use.
 ACTOR_TERMS = {"actor_penalty": "train/actor_l2", "actor_q": "train/actor_q"}
+#: The training env's VecNormalize settings that the validation env's copies.
+_NORMALIZE_SETTINGS = ("norm_obs", "clip_obs", "gamma", "epsilon", "norm_obs_keys")
+
+
+def _mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else float("nan")
 
 
 class EpochEvalCallback(BaseCallback):
     """
-    The epoch protocol of CONTHER (section IV-B): an epoch is ``episodes_per_epoch`` training episodes
-    (each followed by the algorithm's own gradient steps, ``train_freq=(1, "episode")``), then
-    ``n_eval_episodes`` deterministic validation episodes.
+    The epoch protocol of CONTHER (section IV-B): an epoch is ``episodes_per_epoch`` training episodes (each followed
+    by the algorithm's gradient steps, ``train_freq=(1, "episode")``), then ``n_eval_episodes`` deterministic
+    validation episodes in an env rebuilt from the training env's spec, with the same context window.
 
-    Per epoch it logs, as one row of ``<log_path>/epochs.csv`` and through SB3's logger under
-    ``epoch/`` (so TensorBoard, progress.csv and stdout show them, dumped at each epoch's end):
+    Per epoch it writes a row of ``<log_path>/epochs.csv`` and logs it under ``epoch/`` (dumped at the epoch's end):
+    ``success_rate`` (the share of validation *transitions* that are successes, the paper's metric),
+    ``final_success_rate`` (of validation episodes successful at their last step), ``mean_reward`` (per validation
+    step), ``mean_episode_return``, and the means over the epoch's gradient steps of ``actor_loss`` and
+    ``critic_loss``. The logger alone gets the means of ``actor_penalty`` (alpha * mean(mu(s)^2)) and ``actor_q``,
+    the two terms of CONTHER's actor loss (TD3 logs neither).
 
-    - ``success_rate``: the share of validation *transitions* whose step is a success (the metric of
-      the paper's figures);
-    - ``final_success_rate``: the share of validation episodes successful at their last step;
-    - ``mean_reward``: the mean reward per validation step, and ``mean_episode_return``;
-    - ``actor_loss`` and ``critic_loss``: means over the epoch's gradient steps;
-    - logger only: ``actor_penalty`` (alpha * mean(mu(s)^2)) and ``actor_q`` (the Q term), the two
-      parts of CONTHER's actor loss, means over the epoch (absent for TD3, which logs neither).
-
-    The validation env is built from the training env's spec, with the same context window, so it
-    needs no YAML of its own.
-
-    With ``checkpoint_dir`` set, every epoch ends with a checkpoint there (:mod:`sb3_conther.protocol.checkpoint`:
-    networks, optimisers, replay buffer, envs, random states, this callback's state), written
-    atomically; a run started again with the same ``checkpoint_dir`` continues from the last whole
-    checkpoint and gives the epochs of an uninterrupted run. The checkpoints are deleted when the run
-    has spent its budget or is solved (``keep_checkpoints=False``); a run that stops any other way
-    (an exception, Ctrl-C under rl_zoo3, another callback) keeps them.
+    With ``checkpoint_dir``, each epoch ends with a checkpoint (:mod:`sb3_conther.protocol.checkpoint`); a run started
+    again with it continues from the last whole one as if never interrupted. They are deleted once the run has spent
+    its budget or is solved, unless ``keep_checkpoints``; a run stopped any other way (an exception, Ctrl-C) keeps them.
 
     :param episodes_per_epoch: Training episodes per epoch (50 in the paper).
     :param n_eval_episodes: Validation episodes after each epoch (10 in the paper).
@@ -80,6 +62,9 @@ class EpochEvalCallback(BaseCallback):
         in a row (None: train to the budget).
     :param verbose: 1 prints a line per epoch.
     """
+
+    #: This callback's attributes that a resumed run needs (its part of a checkpoint).
+    _STATE = ("episodes", "epoch", "history", "_actor_losses", "_critic_losses", "_last_updates", "solved", "_actor_terms")
 
     def __init__(
         self,
@@ -116,7 +101,6 @@ class EpochEvalCallback(BaseCallback):
         self._actor_terms: dict[str, list[float]] = {name: [] for name in ACTOR_TERMS}
         self._last_updates = -1
 
-    # ------------------------------------------------------------------ set-up
     def _init_callback(self) -> None:
         # SB3's TD3, SAC and TQC build their buffer with no hook before it: this is the first look at it.
         check_replay_buffer(self.model)
@@ -151,9 +135,8 @@ class EpochEvalCallback(BaseCallback):
                 stacklevel=2,
             )
 
-    # ------------------------------------------------------------------ checkpoints
-    #: This callback's attributes that a resumed run needs.
-    _STATE = ("episodes", "epoch", "history", "_actor_losses", "_critic_losses", "_last_updates", "solved", "_actor_terms")
+    def _state(self) -> dict[str, Any]:
+        return {name: getattr(self, name) for name in self._STATE}
 
     def _resume(self) -> None:
         assert self.checkpoint_dir is not None
@@ -168,18 +151,13 @@ class EpochEvalCallback(BaseCallback):
             buffer.set_env(train_env)
         self.model.set_env(train_env, force_reset=False)
         self.eval_env = eval_env
-        for name, value in legacy.callback_state(state, {name: getattr(self, name) for name in self._STATE}).items():
+        for name, value in legacy.callback_state(state, self._state()).items():
             setattr(self, name, value)
         print(
             f"sb3_conther: resuming from the end of epoch {self.epoch} ({self.model.num_timesteps} steps), "
             f"checkpoint {folder}; delete {self.checkpoint_dir} to start afresh",
             flush=True,
         )
-
-    def _save_checkpoint(self) -> None:
-        assert self.checkpoint_dir is not None
-        state = {name: getattr(self, name) for name in self._STATE}
-        save_checkpoint(self.checkpoint_dir, self.epoch, self.model, self.eval_env, state)  # type: ignore[arg-type]
 
     def _make_eval_env(self) -> VecEnv:
         train_env = self.training_env
@@ -190,12 +168,10 @@ class EpochEvalCallback(BaseCallback):
             raise ValueError("EpochEvalCallback cannot rebuild an unregistered env; pass eval_env=... explicitly.")
         window_len = window_len_of(train_env.observation_space)
         context_len = None if window_len is None else window_len - 1
-        past_actions = False
-        if context_len is not None:
-            try:  # the training window's own setting (through the training env's wrappers)
-                past_actions = bool(train_env.get_attr("past_actions", indices=[0])[0])
-            except AttributeError:
-                past_actions = False
+        try:  # the training window's own setting (through the training env's wrappers)
+            past_actions = context_len is not None and bool(train_env.get_attr("past_actions", indices=[0])[0])
+        except AttributeError:
+            past_actions = False
 
         def make() -> gym.Env:
             env: gym.Env = Monitor(gym.make(spec.id, **spec.kwargs), info_keywords=("is_success",))
@@ -207,36 +183,27 @@ class EpochEvalCallback(BaseCallback):
             eval_env.seed(self.model.seed + 10_000)
         normalize = unwrap_vec_normalize(train_env)
         if normalize is not None:
-            # A policy trained behind VecNormalize (rl_zoo3's `normalize: true`) reads normalised
-            # observations: validation goes through the same statistics, copied from the training env
-            # before every validation (validate) and never updated by it; rewards stay raw.
-            eval_env = VecNormalize(
-                eval_env,
-                training=False,
-                norm_obs=normalize.norm_obs,
-                norm_reward=False,
-                clip_obs=normalize.clip_obs,
-                gamma=normalize.gamma,
-                epsilon=normalize.epsilon,
-                norm_obs_keys=normalize.norm_obs_keys,
-            )
+            # A policy trained behind VecNormalize (rl_zoo3's `normalize: true`) reads normalised observations: validation
+            # uses the training env's statistics (copied before each validation, never updated); rewards stay raw.
+            settings = {name: getattr(normalize, name) for name in _NORMALIZE_SETTINGS}
+            eval_env = VecNormalize(eval_env, training=False, norm_reward=False, **settings)
         return eval_env
 
-    # ------------------------------------------------------------------ hooks
     def _on_step(self) -> bool:
         self.episodes += int(np.sum(self.locals["dones"]))
         return not self.solved
 
-    def _on_rollout_start(self) -> None:
-        # Called after the previous rollout's gradient steps: their losses are in the logger now.
-        self._collect_losses()
-        if self.episodes >= (self.epoch + 1) * self.episodes_per_epoch:
-            self._end_epoch()
-
-    def _on_training_end(self) -> None:
+    def _end_epoch_if_due(self) -> None:
+        # Called after a rollout's gradient steps: their losses are in the logger now.
         self._collect_losses()
         if self.episodes >= (self.epoch + 1) * self.episodes_per_epoch and not self.solved:
             self._end_epoch()
+
+    def _on_rollout_start(self) -> None:
+        self._end_epoch_if_due()
+
+    def _on_training_end(self) -> None:
+        self._end_epoch_if_due()
         # rl_zoo3 calls this from a ``finally`` as well, after a crash or Ctrl-C: the checkpoints are
         # deleted only when the run is whole (its budget spent, or solved), never from an unfinished one.
         whole = self.solved or self.model.num_timesteps >= self.model._total_timesteps
@@ -249,27 +216,23 @@ class EpochEvalCallback(BaseCallback):
             return
         self._last_updates = updates
         values = self.model.logger.name_to_value
-        if "train/critic_loss" in values:
-            self._critic_losses.append(float(values["train/critic_loss"]))
-        if "train/actor_loss" in values:
-            self._actor_losses.append(float(values["train/actor_loss"]))
-        for name, key in ACTOR_TERMS.items():
+        collected = {"train/critic_loss": self._critic_losses, "train/actor_loss": self._actor_losses}
+        collected |= {key: self._actor_terms[name] for name, key in ACTOR_TERMS.items()}
+        for key, losses in collected.items():
             if key in values:
-                self._actor_terms[name].append(float(values[key]))
+                losses.append(float(values[key]))
 
-    # ------------------------------------------------------------------ validation
     def validate(self) -> dict[str, float]:
-        """Run the validation episodes; return success rate (per transition and final step) and rewards."""
+        """Run the validation episodes; return their :data:`VALIDATION_METRICS`."""
         step_success: list[float] = []
         final_success: list[float] = []
         step_rewards: list[float] = []
 
         def record(local_vars: dict[str, Any], _globals: dict[str, Any]) -> None:
-            info = local_vars["info"]
-            step_success.append(float(info.get("is_success", 0.0)))
+            step_success.append(float(local_vars["info"].get("is_success", 0.0)))
             step_rewards.append(float(local_vars["reward"]))
             if local_vars["done"]:
-                final_success.append(float(info.get("is_success", 0.0)))
+                final_success.append(step_success[-1])
 
         assert self.eval_env is not None
         if isinstance(self.eval_env, VecEnv):
@@ -283,12 +246,8 @@ class EpochEvalCallback(BaseCallback):
             callback=record,
             warn=False,
         )
-        return {
-            "success_rate": float(np.mean(step_success)),
-            "final_success_rate": float(np.mean(final_success)),
-            "mean_reward": float(np.mean(step_rewards)),
-            "mean_episode_return": float(np.mean(returns)),
-        }
+        measured = (step_success, final_success, step_rewards, returns)
+        return {name: float(np.mean(values)) for name, values in zip(VALIDATION_METRICS, measured, strict=True)}
 
     def _end_epoch(self) -> None:
         self.epoch += 1
@@ -297,16 +256,16 @@ class EpochEvalCallback(BaseCallback):
             "timesteps": self.num_timesteps,
             "episodes": self.episodes,
             **self.validate(),
-            "actor_loss": float(np.mean(self._actor_losses)) if self._actor_losses else float("nan"),
-            "critic_loss": float(np.mean(self._critic_losses)) if self._critic_losses else float("nan"),
+            "actor_loss": _mean(self._actor_losses),
+            "critic_loss": _mean(self._critic_losses),
         }
-        self._actor_losses, self._critic_losses = [], []
         self.history.append(row)
         for key, value in row.items():
             self.logger.record(f"epoch/{key}", value)
         for name, terms in self._actor_terms.items():
             if terms:
-                self.logger.record(f"epoch/{name}", float(np.mean(terms)))
+                self.logger.record(f"epoch/{name}", _mean(terms))
+        self._actor_losses, self._critic_losses = [], []
         self._actor_terms = {name: [] for name in ACTOR_TERMS}
         # Written now, at the epoch's step: SB3 dumps only every log_interval episodes, and never
         # after the last one, so the final epoch would otherwise not reach TensorBoard or the CSV.
@@ -327,7 +286,7 @@ class EpochEvalCallback(BaseCallback):
                 print(f"solved: final-step success 1.0 for {streak} epochs in a row; training stops", flush=True)
         if self.checkpoint_dir is not None and self._checkpointing:
             try:
-                self._save_checkpoint()
+                save_checkpoint(self.checkpoint_dir, self.epoch, self.model, self.eval_env, self._state())  # type: ignore[arg-type]
             except EnvsNotPicklable as error:
                 # Training goes on: the run loses only the chance to resume after a crash.
                 self._checkpointing = False

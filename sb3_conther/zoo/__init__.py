@@ -7,13 +7,12 @@ are fixed then). ``main()`` is what ``zoo_plugin.py`` calls::
     python zoo_plugin.py enjoy --algo conther --env UR3Reach-v0 -f logs/ --no-render
     python zoo_plugin.py record_video --algo conther --env UR3Reach-v0 -f logs/ -n 100
 
-YAML files name sb3_conther's classes by dotted path (``sb3_conther.ContextHerReplayBuffer``), which
-rl_zoo3 resolves itself; the few writes into rl_zoo3 that remain are all in
-:mod:`sb3_conther.zoo.patches`.
+YAML files name sb3_conther's classes by dotted path, which rl_zoo3 resolves; the rest is :mod:`sb3_conther.zoo.patches`.
 """
 
 from __future__ import annotations
 
+import importlib
 import os
 import runpy
 import sys
@@ -25,6 +24,10 @@ from pathlib import Path
 from typing import Any
 
 import optuna
+import rl_zoo3
+from rl_zoo3 import exp_manager
+from rl_zoo3.exp_manager import ExperimentManager
+from rl_zoo3.utils import ALGOS, get_class_by_name, get_wrapper_class
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 import sb3_conther
@@ -46,6 +49,9 @@ TUNED_TRANSFORMER_SETTINGS = ("d_model", "n_heads", "n_layers", "ff_dim", "gated
 TRANSFORMER_KEYS = frozenset({*TUNED_TRANSFORMER_SETTINGS, "context_len"})
 #: The nested settings a trial refines rather than replaces (rl_zoo3 would replace them whole).
 NESTED_KEYS = ("policy_kwargs", "replay_buffer_kwargs")
+#: zoo_plugin.py's commands: the rl_zoo3 module of each, whose function of the command's name runs it.
+COMMANDS = {name: f"rl_zoo3.{name}" for name in ("train", "enjoy", "record_video")}
+COMMANDS |= {name: f"rl_zoo3.plots.{name}" for name in ("plot_train", "all_plots", "plot_from_file")}
 
 
 def register(command: str | None = None) -> None:
@@ -56,7 +62,6 @@ def register(command: str | None = None) -> None:
     zoo_patches.install(plugin, command)
 
 
-# ---------------------------------------------------------------------------------------------- Optuna
 def sample_context_params(trial: optuna.Trial, algo: str, windowed: bool, relabels: bool) -> dict[str, Any]:
     """Suggest the TD3, transformer, context and HER parameters of one trial (raw trial values)."""
     params: dict[str, Any] = {
@@ -86,59 +91,41 @@ def sample_context_params(trial: optuna.Trial, algo: str, windowed: bool, relabe
 def convert_context_params(params: dict[str, Any]) -> dict[str, Any]:
     """Trial values -> model hyperparameters (``context_len`` stays a key: it configures the env wrapper)."""
     out: dict[str, Any] = {}
-    policy_kwargs: dict[str, Any] = {}
-    buffer_kwargs: dict[str, Any] = {}
+    nested: dict[str, dict[str, Any]] = {key: {} for key in NESTED_KEYS}
     for key, value in params.items():
         if key == "one_minus_gamma":
             out["gamma"] = 1 - value
         elif key == "batch_size_pow":
             out["batch_size"] = 2**value
         elif key == "head":
-            policy_kwargs["net_arch"] = HEAD_ARCHS[value]
+            nested["policy_kwargs"]["net_arch"] = HEAD_ARCHS[value]
         elif key in TUNED_TRANSFORMER_SETTINGS:
-            policy_kwargs[key] = value
+            nested["policy_kwargs"][key] = value
         elif key in ("n_sampled_goal", "goal_selection_strategy"):
-            buffer_kwargs[key] = value
+            nested["replay_buffer_kwargs"][key] = value
         else:
             out[key] = value
-    if policy_kwargs:
-        out["policy_kwargs"] = policy_kwargs
-    if buffer_kwargs:
-        out["replay_buffer_kwargs"] = buffer_kwargs
-    return out
-
-
-def _wrapper_entries(spec: Any) -> list[tuple[str, dict[str, Any]]]:
-    """A YAML ``env_wrapper`` value (a name, a {name: kwargs} dict, or a list of them) as (name, kwargs) pairs."""
-    if spec is None:
-        return []
-    entries = spec if isinstance(spec, list) else [spec]
-    return [(next(iter(e)), dict(e[next(iter(e))] or {})) if isinstance(e, dict) else (str(e), {}) for e in entries]
-
-
-def _is_context_wrapper(name: str) -> bool:
-    return name.endswith("ContextWindowWrapper")
+    return {**out, **{key: kwargs for key, kwargs in nested.items() if kwargs}}
 
 
 def _context_wrapper_spec(spec: Any, context_len: int) -> list[dict[str, dict[str, Any]]]:
-    """The YAML ``env_wrapper`` entry with ContextWindowWrapper's context_len replaced."""
+    """A YAML ``env_wrapper`` value (a name, a {name: kwargs} dict, or a list of them) as a list of {name: kwargs},
+    with ContextWindowWrapper's context_len replaced."""
+    entries = [] if spec is None else spec if isinstance(spec, list) else [spec]
+    pairs = [next(iter(e.items())) if isinstance(e, dict) else (str(e), None) for e in entries]
     return [
-        {name: {**kwargs, "context_len": context_len} if _is_context_wrapper(name) else kwargs}
-        for name, kwargs in _wrapper_entries(spec)
+        {name: {**(kwargs or {}), "context_len": context_len} if name.endswith("ContextWindowWrapper") else dict(kwargs or {})}
+        for name, kwargs in pairs
     ]
 
 
 def _resolve_buffer_class(value: Any) -> Any:
     """
-    A YAML ``replay_buffer_class`` string as a class, where rl_zoo3 would ``eval`` it in its own module.
-
-    rl_zoo3 evaluates the string in exp_manager's globals (exp_manager.py:480), where only its own
-    imports are names: a dotted path (``sb3_conther.ContextHerReplayBuffer``) goes through its
-    ``get_class_by_name`` instead, and a bare sb3_conther name (the YAML files before 0.2.0) through the
-    package's ``__all__``. Anything else is left to rl_zoo3 (``HerReplayBuffer``, ``dict(...)``).
+    A YAML ``replay_buffer_class`` string as a class, where rl_zoo3 would ``eval`` it in exp_manager's globals
+    (exp_manager.py:480), which know only its own imports: a dotted path (``sb3_conther.ContextHerReplayBuffer``)
+    goes through its ``get_class_by_name``, a bare sb3_conther name (YAML files before 0.2.0) through the package's
+    ``__all__``. Anything else is left to rl_zoo3 (``HerReplayBuffer``, ``dict(...)``).
     """
-    from rl_zoo3.utils import get_class_by_name
-
     if not isinstance(value, str):
         return value
     name = value.strip()
@@ -164,13 +151,10 @@ def packaged_config(config: str, algo: str) -> str:
     """
     rl_zoo3's ``-conf`` value, understanding the names of the YAML files shipped in :data:`sb3_conther.data.HYPERPARAMS`.
 
-    An existing file is taken as it is, and so is a Python module name; a bare ``name`` is ``name.yml``
-    here if there is one, else (like a bare ``name.yml`` that is no file here) the package's ``name.yml``.
-    rl_zoo3's default, ``<rl_zoo3>/hyperparams/<algo>.yml``, becomes the package's ``conther_v1.yml`` for
-    ``--algo conther``.
+    An existing file or a Python module name is taken as it is; a bare ``name`` is ``name.yml`` here if there is one,
+    else (like a bare ``name.yml`` that is no file here) the package's ``name.yml``. rl_zoo3's default,
+    ``<rl_zoo3>/hyperparams/<algo>.yml``, becomes the package's ``conther_v1.yml`` for ``--algo conther``.
     """
-    import rl_zoo3
-
     path = Path(config)
     if path.is_file():
         return config
@@ -189,28 +173,19 @@ def packaged_config(config: str, algo: str) -> str:
     return config
 
 
-def _exp_manager_base() -> type:
-    from rl_zoo3.exp_manager import ExperimentManager
-
-    return ExperimentManager
-
-
-class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
+class ContextExperimentManager(ExperimentManager):
     """
     rl_zoo3's ExperimentManager, for YAML files that use sb3_conther's policy and buffer.
 
     - ``--algo td3`` (or any algorithm but CONTHER) runs a CONTHER YAML without CONTHER's own keys.
-    - ``-optimize`` samples the TD3, transformer, window and HER parameters
-      (:func:`sample_context_params`) and merges them into the YAML's ``policy_kwargs`` and
-      ``replay_buffer_kwargs``: rl_zoo3's own sampler recognises HER only by ``== HerReplayBuffer``
-      and replaces ``policy_kwargs`` with ``{net_arch}``. The training protocol (``train_freq``,
-      ``gradient_steps``) stays as the YAML states it.
+    - ``-optimize`` samples the TD3, transformer, window and HER parameters (:func:`sample_context_params`) and
+      merges them into the YAML's ``policy_kwargs`` and ``replay_buffer_kwargs`` (rl_zoo3's own sampler recognises
+      HER only by ``== HerReplayBuffer`` and replaces ``policy_kwargs`` with ``{net_arch}``); ``train_freq`` and
+      ``gradient_steps`` stay as the YAML states them.
     - ``--storage/--study-name/--trial-id`` reloads such a trial with the YAML's own settings kept
       (``concat_last_step``, the buffer class) and the trial's window length on the env wrapper.
     - ``EpochEvalCallback`` writes next to the run's model, with resumable checkpoints per (env, seed).
-    - ``-conf conther_v1`` (or ``conther_v1.yml``) names one of the YAML files shipped in the package
-      when no such file is in the current folder; with no ``-conf``, ``--algo conther`` reads
-      ``conther_v1.yml`` (rl_zoo3 would look for ``conther.yml`` among its own).
+    - ``-conf`` also names the YAML files shipped in the package (:func:`packaged_config`).
     """
 
     config: str
@@ -221,7 +196,6 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
     _trial_nested: dict[str, dict[str, Any]] | None = None
     _windowed: bool | None = None
 
-    # ------------------------------------------------------------------ YAML
     def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
         self.config = packaged_config(self.config, self.algo)
         self._trial_nested = {}
@@ -229,8 +203,6 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
         # rl_zoo3 merges a reloaded trial with dict.update (exp_manager.py:362): the trial's policy_kwargs
         # would replace the YAML's whole, concat_last_step included. Merge them one level down instead,
         # unless --hyperparams set the key (the command line wins, as in rl_zoo3).
-        import rl_zoo3.exp_manager as exp_manager
-
         custom = self.custom_hyperparams or {}
         for key, trial_value in (self._trial_nested or {}).items():
             if key in custom:
@@ -249,8 +221,6 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
         return params
 
     def _preprocess_hyperparams(self, hyperparams: dict[str, Any]) -> Any:
-        from rl_zoo3.utils import ALGOS, get_wrapper_class
-
         self._env_wrapper_spec = hyperparams.get("env_wrapper")
         if not issubclass(ALGOS[self.algo], CONTHER):
             # The same YAML runs with TD3's actor loss and target schedule: CONTHER's own keys would be a TypeError.
@@ -263,24 +233,21 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
         context_len = hyperparams.pop("context_len", None)
         processed, env_wrapper, callbacks, vec_env_wrapper = super()._preprocess_hyperparams(hyperparams)
         if context_len is not None:
-            env_wrapper = get_wrapper_class({"env_wrapper": _context_wrapper_spec(self._env_wrapper_spec, context_len)})
-            self._tie_update_period(context_len)
+            env_wrapper = self._context_env(context_len)
         return processed, env_wrapper, callbacks, vec_env_wrapper
 
-    def _tie_update_period(self, context_len: int) -> dict[str, Any]:
-        """The paper ties the trajectory tasks' update period to the context, K/2 steps; return the env kwargs."""
+    def _context_env(self, context_len: int) -> Callable | None:
+        """The YAML's env wrapper with a window of ``context_len``; the trajectory tasks' update period becomes K/2 steps
+        too (tied to the context, as in the paper)."""
         if "update_every" in self.env_kwargs:
             self.env_kwargs = {**self.env_kwargs, "update_every": max(1, context_len // 2)}
             self.eval_env_kwargs = {**self.eval_env_kwargs, "update_every": max(1, context_len // 2)}
-        return self.env_kwargs
+        return get_wrapper_class({"env_wrapper": _context_wrapper_spec(self._env_wrapper_spec, context_len)})
 
-    # ------------------------------------------------------------------ training
     def learn(self, model: BaseAlgorithm) -> None:
         check_replay_buffer(model)
         # The epoch metrics go next to the run's model and monitor files.
-        for callback in self.callbacks:
-            if not isinstance(callback, EpochEvalCallback):
-                continue
+        for callback in (callback for callback in self.callbacks if isinstance(callback, EpochEvalCallback)):
             if callback.log_path is None:
                 callback.log_path = self.save_path
             if callback.checkpoint_dir is None:
@@ -289,7 +256,6 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
                 callback.checkpoint_dir = os.path.join(self.log_path, f"{self.env_name}_seed{self.seed}.checkpoints")
         super().learn(model)
 
-    # ------------------------------------------------------------------ Optuna
     def _env_is_windowed(self) -> bool:
         """Whether the YAML's env carries a window (asked of one env built as the runs build it)."""
         if self._windowed is None:
@@ -302,8 +268,6 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
         base = self._hyperparams
         if not _uses_context(base):
             return super().objective(trial)
-        from rl_zoo3.utils import get_wrapper_class
-
         windowed = self._env_is_windowed()
         buffer_class = base.get("replay_buffer_class")
         relabels = (
@@ -318,11 +282,9 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
             sampled = convert_context_params(sample_context_params(trial, self.algo, windowed, relabels))
             context_len = sampled.pop("context_len", None)
             if context_len is not None:
-                self.env_wrapper = get_wrapper_class(
-                    {"env_wrapper": _context_wrapper_spec(self._env_wrapper_spec, context_len)}
-                )
-                if "update_every" in original_env_kwargs:
-                    trial.set_user_attr("env_kwargs", self._tie_update_period(context_len))  # what a reload needs
+                self.env_wrapper = self._context_env(context_len)
+                if "update_every" in self.env_kwargs:
+                    trial.set_user_attr("env_kwargs", self.env_kwargs)  # what a reload needs
             for key in NESTED_KEYS:
                 if key in sampled:
                     sampled[key] = {**(base.get(key) or {}), **sampled[key]}
@@ -337,34 +299,10 @@ class ContextExperimentManager(_exp_manager_base()):  # type: ignore[misc]
             self.env_kwargs, self.eval_env_kwargs = original_env_kwargs, original_eval_kwargs
 
 
-# ---------------------------------------------------------------------------------------------- commands
-def _record_video() -> None:
-    # rl_zoo3.record_video is a script (all its code under `if __name__ == "__main__"`): run it as one.
-    runpy.run_module("rl_zoo3.record_video", run_name="__main__", alter_sys=True)
-
-
-def _commands() -> dict[str, Callable[[], None]]:
-    from rl_zoo3.enjoy import enjoy
-    from rl_zoo3.plots import all_plots, plot_from_file, plot_train
-    from rl_zoo3.train import train
-
-    return {
-        "train": train,
-        "enjoy": enjoy,
-        "record_video": _record_video,
-        "plot_train": plot_train,
-        "all_plots": all_plots,
-        "plot_from_file": plot_from_file,
-    }
-
-
 def offscreen_gl() -> None:
     """
-    Choose an offscreen OpenGL backend for MuJoCo when there is no display and none was chosen.
-
-    MuJoCo reads ``MUJOCO_GL`` once, when it is imported; its default (GLFW) needs a display. EGL
-    works without one (Mesa's software EGL on a machine without a GPU); set ``MUJOCO_GL=osmesa`` to
-    use OSMesa instead.
+    Choose an offscreen OpenGL backend for MuJoCo (read once, at its import) when there is no display and none was
+    chosen: EGL, which works without a display or GPU (Mesa's software EGL); ``MUJOCO_GL=osmesa`` picks OSMesa instead.
     """
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         os.environ.setdefault("MUJOCO_GL", "egl")
@@ -372,11 +310,10 @@ def offscreen_gl() -> None:
 
 def exit_with_parent() -> None:
     """
-    In a training process started by a comparison or a study worker: exit as soon as that process has died.
+    Exit as soon as the process whose pid is in ``SB3_CONTHER_PARENT_PID`` (a comparison or a study worker) has died.
 
-    Otherwise a killed comparison or worker would leave its run training while the queue hands the same run to
-    another worker, two processes writing one run folder. The parent's pid comes in
-    ``SB3_CONTHER_PARENT_PID``; without it this does nothing.
+    Otherwise a killed worker would leave its run training while the queue hands the same run to another
+    worker, two processes writing one run folder. Without that variable this does nothing.
     """
     parent = os.environ.pop("SB3_CONTHER_PARENT_PID", None)  # popped: this process's own children are not watched
     if not parent:
@@ -397,10 +334,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args and args[0] == "record_video":
         offscreen_gl()  # before register() imports MuJoCo
     register(args[0] if args else None)
-    commands = _commands()
-    if not args or args[0] not in commands:
+    if not args or args[0] not in COMMANDS:
         given = args[0] if args else "nothing"
-        raise SystemExit(f"the first argument must be a command, one of {sorted(commands)}; got {given}.")
+        raise SystemExit(f"the first argument must be a command, one of {sorted(COMMANDS)}; got {given}.")
     command = args.pop(0)
     sys.argv = [f"zoo_plugin.py {command}", *args]
-    commands[command]()
+    if command == "record_video":
+        # rl_zoo3.record_video is a script (all its code under `if __name__ == "__main__"`): run it as one.
+        runpy.run_module(COMMANDS[command], run_name="__main__", alter_sys=True)
+    else:  # imported only now: the plots' modules load matplotlib, pandas and seaborn
+        getattr(importlib.import_module(COMMANDS[command]), command)()

@@ -1,13 +1,10 @@
 """
 Every write sb3_conther makes into rl_zoo3 (2.9.2), in one place, each where rl_zoo3 offers no public hook.
 
-What rl_zoo3 does offer is used instead of patching: dotted class names in YAML (``env_wrapper``,
-``callback``, ``policy``, resolved by its own ``get_wrapper_class`` / ``get_callback_list`` /
-``get_class_by_name``), ``--gym-packages``, and subclassing ``ExperimentManager``. What remains is
-four table or module entries and, for enjoy and record_video, one more value of the first, listed
-in :data:`PATCHES`. Each names the rl_zoo3 2.9.2 code it
-stands in for and carries a ``check`` that ``tests/test_zoo_patches.py`` runs: when rl_zoo3 changes
-underneath, that test fails with the patch's name and what moved, before a user's run breaks.
+What rl_zoo3 does offer is used instead: dotted class names in YAML (resolved by its own ``get_wrapper_class``,
+``get_callback_list``, ``get_class_by_name``), ``--gym-packages``, and subclassing ``ExperimentManager``. The rest
+is :data:`PATCHES`: each names the rl_zoo3 code it stands in for and carries a ``check``, which
+``tests/test_zoo_patches.py`` runs so that a change in rl_zoo3 fails there, naming the patch, before a user's run.
 """
 
 from __future__ import annotations
@@ -17,9 +14,16 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import optuna
+import rl_zoo3
+import rl_zoo3.enjoy
+import rl_zoo3.exp_manager
+import rl_zoo3.hyperparams_opt
+import rl_zoo3.train
+import rl_zoo3.utils
 
 #: The algorithms whose YAML may use the context policy and buffer (sac/tqc: sb3_conther's SAC/TQC
 #: context policies; the entries fall back to rl_zoo3's own sampler for every other YAML).
@@ -48,9 +52,7 @@ class ContextSampler:
 
     def __call__(self, trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
         sampler = TRIAL_SAMPLER.get()
-        if sampler is None:
-            return self.fallback(trial, n_actions, n_envs, additional_args)
-        return sampler(trial)
+        return self.fallback(trial, n_actions, n_envs, additional_args) if sampler is None else sampler(trial)
 
 
 @dataclass(frozen=True)
@@ -71,17 +73,11 @@ class ContextConverter:
         self.fallback, self.plugin = fallback, plugin
 
     def __call__(self, params: dict[str, Any]) -> dict[str, Any]:
-        if self.plugin.trial_keys & set(params):
-            return self.plugin.convert_trial(params)
-        return self.fallback(params)
+        return self.plugin.convert_trial(params) if self.plugin.trial_keys & set(params) else self.fallback(params)
 
 
-# ---------------------------------------------------------------------------------------------- checks
 def _source_has(obj: Any, text: str, patch: str) -> None:
-    import rl_zoo3
-
-    source = inspect.getsource(obj)
-    if text not in source:
+    if text not in inspect.getsource(obj):
         raise AssertionError(
             f"rl_zoo3 {rl_zoo3.__version__}: {obj.__module__}.{obj.__qualname__} no longer contains {text!r}, which "
             f"sb3_conther's patch {patch!r} stands in for (written against rl_zoo3 2.9.2); update "
@@ -99,11 +95,6 @@ def _attribute(module: Any, name: str, patch: str) -> Any:
 
 
 def _check_algos() -> None:
-    import rl_zoo3.enjoy
-    import rl_zoo3.exp_manager
-    import rl_zoo3.train
-    import rl_zoo3.utils
-
     algos = _attribute(rl_zoo3.utils, "ALGOS", "algos")
     assert isinstance(algos, dict), f"rl_zoo3.utils.ALGOS is a {type(algos).__name__}, no longer a dict (patch 'algos')."
     for module in (rl_zoo3.train, rl_zoo3.enjoy, rl_zoo3.exp_manager):
@@ -120,56 +111,41 @@ PLAY_OFF_POLICY = 'off_policy_algos = ["qrdqn", "dqn", "ddpg", "sac", "her", "td
 
 
 def _check_playing() -> None:
-    import rl_zoo3.enjoy
+    # Imported here only: main() runs this script with runpy, which warns about a module imported before.
     import rl_zoo3.record_video
 
     for obj in (rl_zoo3.enjoy.enjoy, rl_zoo3.record_video):
-        _source_has(obj, PLAY_OFF_POLICY, "playing")
-        _source_has(obj, "kwargs.update(dict(buffer_size=1))", "playing")
-        _source_has(obj, "ALGOS[algo].load(model_path", "playing")
+        for text in (PLAY_OFF_POLICY, "kwargs.update(dict(buffer_size=1))", "ALGOS[algo].load(model_path"):
+            _source_has(obj, text, "playing")
 
 
 def _check_experiment_manager() -> None:
-    import rl_zoo3.exp_manager
-    import rl_zoo3.train
-
     current = _attribute(rl_zoo3.train, "ExperimentManager", "experiment_manager")
     assert issubclass(current, rl_zoo3.exp_manager.ExperimentManager)
     _source_has(rl_zoo3.train.train, "exp_manager = ExperimentManager(", "experiment_manager")
 
 
-def _check_sampler() -> None:
-    import rl_zoo3.exp_manager
-    import rl_zoo3.hyperparams_opt
-
-    table = _attribute(rl_zoo3.hyperparams_opt, "HYPERPARAMS_SAMPLER", "sampler")
-    assert _attribute(rl_zoo3.exp_manager, "HYPERPARAMS_SAMPLER", "sampler") is table
-    assert "td3" in table, "rl_zoo3's HYPERPARAMS_SAMPLER has no 'td3' entry, which 'conther' falls back to (patch 'sampler')."
-    _source_has(
-        rl_zoo3.exp_manager.ExperimentManager.objective,
-        "HYPERPARAMS_SAMPLER[self.algo](trial, self.n_actions, n_envs, additional_args)",
-        "sampler",
-    )
+def _check_table(patch: str, name: str, caller: str, args: str) -> None:
+    """Patch ``patch``'s table ``name`` is exp_manager's too, has the 'td3' entry it falls back to, and is called as
+    ``name[self.algo](args)`` in ``ExperimentManager.<caller>``."""
+    table = _attribute(rl_zoo3.hyperparams_opt, name, patch)
+    assert _attribute(rl_zoo3.exp_manager, name, patch) is table
+    assert "td3" in table, f"rl_zoo3's {name} has no 'td3' entry, which 'conther' falls back to (patch {patch!r})."
+    _source_has(getattr(rl_zoo3.exp_manager.ExperimentManager, caller), f"{name}[self.algo]({args})", patch)
 
 
-def _check_converter() -> None:
-    import rl_zoo3.exp_manager
-    import rl_zoo3.hyperparams_opt
-
-    table = _attribute(rl_zoo3.hyperparams_opt, "HYPERPARAMS_CONVERTER", "converter")
-    assert _attribute(rl_zoo3.exp_manager, "HYPERPARAMS_CONVERTER", "converter") is table
-    _source_has(rl_zoo3.exp_manager.ExperimentManager.load_trial, "HYPERPARAMS_CONVERTER[self.algo](params)", "converter")
-
-
-# ---------------------------------------------------------------------------------------------- installs
 def _install_algos(plugin: Plugin) -> None:
-    import rl_zoo3.utils
-
     rl_zoo3.utils.ALGOS["conther"] = plugin.algorithm
 
 
-def _playing_class(algorithm: type) -> type:
-    class PlayingCONTHER(algorithm):  # type: ignore[misc,valid-type]
+def _install_playing(plugin: Plugin) -> None:
+    """
+    For ``enjoy`` and ``record_video`` (after 'algos'): ``--algo conther`` loads with a buffer of one row, as rl_zoo3
+    loads the algorithms of :data:`PLAY_OFF_POLICY`, rather than the trained model's million rows to play 100 steps.
+    ``train`` keeps ``CONTHER`` itself, so ``--trained-agent`` continues with the buffer it was trained with.
+    """
+
+    class PlayingCONTHER(plugin.algorithm):  # type: ignore[misc,name-defined]
         """CONTHER as enjoy and record_video load it: a replay buffer of one row, as rl_zoo3 does for TD3."""
 
         @classmethod
@@ -177,47 +153,27 @@ def _playing_class(algorithm: type) -> type:
             kwargs.setdefault("buffer_size", 1)  # the trained policy plays; nothing is stored or sampled
             return super().load(path, env=env, **kwargs)
 
-    return PlayingCONTHER
-
-
-def _install_playing(plugin: Plugin) -> None:
-    """
-    For ``enjoy`` and ``record_video`` only (after 'algos'): ``--algo conther`` loads with a buffer of one row.
-
-    rl_zoo3 gives ``buffer_size=1`` to the off-policy algorithms in a list local to each command
-    (:data:`PLAY_OFF_POLICY`), which has no 'conther': without this, the trained model's million-row
-    buffer is allocated to play 100 steps (about 130 MB and 4 s on UR3Reach). ``train`` keeps
-    ``CONTHER`` itself, so ``--trained-agent`` continues with the buffer it was trained with.
-    """
-    import rl_zoo3.utils
-
-    rl_zoo3.utils.ALGOS["conther"] = _playing_class(plugin.algorithm)
+    rl_zoo3.utils.ALGOS["conther"] = PlayingCONTHER
 
 
 def _install_experiment_manager(plugin: Plugin) -> None:
-    import rl_zoo3.train
-
     rl_zoo3.train.ExperimentManager = plugin.experiment_manager  # type: ignore[misc,assignment]
 
 
-def _install_sampler(plugin: Plugin) -> None:
-    import rl_zoo3.hyperparams_opt as opt
-
-    table: dict[str, Any] = opt.HYPERPARAMS_SAMPLER
+def _wrap_entries(table: dict[str, Any], entry: type, wrap: Callable[[Any], Any]) -> None:
+    """Give each of :data:`CONTEXT_ALGOS` the ``entry`` made by ``wrap`` from rl_zoo3's own (conther: td3's)."""
     for algo in CONTEXT_ALGOS:
         current = table.get(algo, table["td3"])  # conther's plain YAMLs are TD3's search space
-        if not isinstance(current, ContextSampler):  # register() is idempotent
-            table[algo] = ContextSampler(current)
+        if not isinstance(current, entry):  # register() is idempotent
+            table[algo] = wrap(current)
+
+
+def _install_sampler(plugin: Plugin) -> None:
+    _wrap_entries(rl_zoo3.hyperparams_opt.HYPERPARAMS_SAMPLER, ContextSampler, ContextSampler)
 
 
 def _install_converter(plugin: Plugin) -> None:
-    import rl_zoo3.hyperparams_opt as opt
-
-    table: dict[str, Any] = opt.HYPERPARAMS_CONVERTER
-    for algo in CONTEXT_ALGOS:
-        current = table.get(algo, table["td3"])
-        if not isinstance(current, ContextConverter):
-            table[algo] = ContextConverter(current, plugin)
+    _wrap_entries(rl_zoo3.hyperparams_opt.HYPERPARAMS_CONVERTER, ContextConverter, lambda own: ContextConverter(own, plugin))
 
 
 @dataclass(frozen=True)
@@ -268,7 +224,7 @@ PATCHES: tuple[ZooPatch, ...] = (
         "the table is the only way to give an algorithm a search space; 'conther' needs an entry at all, and the "
         "context algos' entries defer to the running context trial (TRIAL_SAMPLER), else to rl_zoo3's own.",
         _install_sampler,
-        _check_sampler,
+        partial(_check_table, "sampler", "HYPERPARAMS_SAMPLER", "objective", "trial, self.n_actions, n_envs, additional_args"),
     ),
     ZooPatch(
         "converter",
@@ -276,7 +232,7 @@ PATCHES: tuple[ZooPatch, ...] = (
         "--trial-id reloads a trial's params through this table only; the context trials' params (d_model, "
         "context_len, ...) need sb3_conther's conversion.",
         _install_converter,
-        _check_converter,
+        partial(_check_table, "converter", "HYPERPARAMS_CONVERTER", "load_trial", "params"),
     ),
 )
 
