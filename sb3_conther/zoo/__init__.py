@@ -111,12 +111,16 @@ def convert_context_params(params: dict[str, Any]) -> dict[str, Any]:
 def _context_wrapper_spec(spec: Any, context_len: int) -> list[dict[str, dict[str, Any]]]:
     """A YAML ``env_wrapper`` value (a name, a {name: kwargs} dict, or a list of them) as a list of {name: kwargs},
     with ContextWindowWrapper's context_len replaced."""
-    entries = [] if spec is None else spec if isinstance(spec, list) else [spec]
-    pairs = [next(iter(e.items())) if isinstance(e, dict) else (str(e), None) for e in entries]
-    return [
-        {name: {**(kwargs or {}), "context_len": context_len} if name.endswith("ContextWindowWrapper") else dict(kwargs or {})}
-        for name, kwargs in pairs
-    ]
+    if spec is None:
+        return []
+    out = []
+    for entry in spec if isinstance(spec, list) else [spec]:
+        name, kwargs = next(iter(entry.items())) if isinstance(entry, dict) else (str(entry), None)
+        kwargs = dict(kwargs or {})
+        if name.endswith("ContextWindowWrapper"):
+            kwargs["context_len"] = context_len
+        out.append({name: kwargs})
+    return out
 
 
 def _resolve_buffer_class(value: Any) -> Any:
