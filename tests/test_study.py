@@ -125,19 +125,42 @@ def test_a_resumed_runs_wall_time_is_scaled_to_the_whole_run_and_marked(tmp_path
 
 
 def test_the_papers_headline_numbers_are_quoted_for_point_reaching_only(tmp_path: Path) -> None:
-    # The same two committed runs, filed once as UR3Reach-v0 and once as UR3Circle-v0.
-    groups = [{"task": task, "variants": ["conther_v1", "td3_her"], "seeds": [0]} for task in ("UR3Reach-v0", "UR3Circle-v0")]
+    # The same two committed runs, filed as UR3Reach-v0 (on the ideal servo too), as UR3Circle-v0, and as
+    # UR3Reach-v0 under a tighter radius.
+    pair = {"variants": ["conther_v1", "td3_her"], "seeds": [0]}
+    groups = [
+        {"task": "UR3Reach-v0", **pair},
+        {"name": "servo", "task": "UR3Reach-v0", "env_kwargs": {"max_joint_acceleration": None}, **pair},
+        {"task": "UR3Circle-v0", **pair},
+        {"name": "radius", "task": "UR3Reach-v0", "env_kwargs": {"distance_threshold": 0.05}, **pair},
+    ]
     loaded = study.Study.load(write_study(tmp_path, "s", groups, 25))
-    for task in ("UR3Reach-v0", "UR3Circle-v0"):
+    tables = {}
+    for group, task in (
+        ("UR3Reach-v0", "UR3Reach-v0"),
+        ("servo", "UR3Reach-v0"),
+        ("UR3Circle-v0", "UR3Circle-v0"),
+        ("radius", "UR3Reach-v0"),
+    ):
         for variant in ("conther_v1", "td3_her"):
-            target = tmp_path / "results" / task / variant / "seed_0.csv"
+            target = tmp_path / "results" / group / variant / "seed_0.csv"
             target.parent.mkdir(parents=True)
             target.write_bytes((ROOT / "docs" / "results" / "reach" / "UR3Reach-v0" / variant / "seed_0.csv").read_bytes())
-    reach, numbers = reports.group_table(loaded, "UR3Reach-v0", "UR3Reach-v0", 25)
-    circle, _ = reports.group_table(loaded, "UR3Circle-v0", "UR3Circle-v0", 25)
+        tables[group], numbers = reports.group_table(loaded, group, task, 25)
     gain = f"- CONTHER-v1 over TD3+HER: {numbers['gain_over_td3_her_pp']:+.1f} pp"
-    assert f"{gain} (paper: +28.21)" in reach.splitlines()
-    assert gain in circle.splitlines() and "(paper: +" not in circle
+    assert f"{gain} (paper: +28.21)" in tables["UR3Reach-v0"].splitlines()
+    assert f"{gain} (paper: +28.21)" in tables["servo"].splitlines()
+    for other in ("UR3Circle-v0", "radius"):
+        assert gain in tables[other].splitlines() and "(paper: +" not in tables[other]
+
+
+def test_a_group_named_twice_reports_with_its_first_runs_epochs(tmp_path: Path) -> None:
+    groups = [
+        {"name": "g", "task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [0], "epochs": 3},
+        {"name": "g", "task": "UR3Reach-v0", "variants": ["td3_her"], "seeds": [0], "epochs": 5},
+    ]
+    loaded = study.Study.load(write_study(tmp_path, "s", groups, 25))
+    assert reports._groups(loaded) == {"g": ("UR3Reach-v0", 3)}
 
 
 def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
@@ -445,6 +468,10 @@ def test_factorial_study_mistakes_say_what_to_change(tmp_path: Path) -> None:
         (
             {"factors": {"a": ["a0", "a1"]}, "groups": [{**group, "variants": ["td3_her", "conther_v1"]}]},
             "a group is one cell: give it one variant",
+        ),
+        (
+            {"factors": {"a": ["a0", "a1"]}, "groups": [group, {**group, "variants": ["conther_v1"]}]},
+            "a group is one cell: name 'x' is taken already",
         ),
         (
             {"factors": {"a": ["a0", "a1"]}, "groups": [{**group, "reuse": "x", "overrides": ["gamma:0.9"]}]},

@@ -153,8 +153,11 @@ def variant_curves(finished: dict[str, Runs]) -> dict[str, list[dict[str, np.nda
 
 
 def _groups(study: Study) -> dict[str, tuple[str, int]]:
-    """Each group's task and epochs, in the study's order."""
-    return {cell.group: (cell.task, cell.epochs) for cell in study.cells()}
+    """Each group's task and epochs (those of its first runs), in the study's order."""
+    groups: dict[str, tuple[str, int]] = {}
+    for cell in study.cells():
+        groups.setdefault(cell.group, (cell.task, cell.epochs))
+    return groups
 
 
 def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5) -> tuple[str, dict[str, Any]]:
@@ -188,8 +191,9 @@ def group_table(study: Study, group: str, task: str, epochs: int, last: int = 5)
         lines.append(f"| {label(variant)} | {len(runs)} ({seeds}) | " + " | ".join(cells) + " |")
     gains = []
     # The paper's two headline numbers are for point reaching on its UR3 (our UR3Reach-v0, any servo);
-    # on other tasks the gains are shown without them.
-    on_paper_task = task.startswith("UR3Reach")
+    # on other tasks, and under other settings (a delay, a radius), the gains are shown without them.
+    settings = {key for cell in study.cells() if cell.group == group for key, _ in cell.env_kwargs}
+    on_paper_task = task.startswith("UR3Reach") and settings <= {"max_joint_acceleration"}
     baselines = [b for b in PAPER_BASELINES if b in success]
     if "conther_v1" in success and len(baselines) > 1:
         gain, low, high = _effect([success["conther_v1"], *(success[b] for b in baselines)], _over_mean)

@@ -198,6 +198,7 @@ class Study:
     def cells(self) -> list[Cell]:
         """Every run the groups declare, checked, seed-major: each group's first seeds, then the next."""
         ranked: list[tuple[int, Cell]] = []
+        names: set[str] = set()
         for index, group in enumerate(self.groups):
             where = f"study {self.name}, group {index + 1}"
             if not isinstance(group, dict) or "task" not in group:
@@ -221,6 +222,9 @@ class Study:
                     f"{where}: 'levels' names a level of every factor ({', '.join(self.factors)}), e.g. "
                     f"{ {name: values[0] for name, values in self.factors.items()} }; got {levels!r}"
                 )
+            if self.factors and name in names:
+                raise ValueError(f"{where}: in a factorial study a group is one cell: name '{name}' is taken already")
+            names.add(name)
             if self.factors and len(variants) != 1:
                 raise ValueError(f"{where}: in a factorial study a group is one cell: give it one variant, got {variants}")
             if group.get("reuse") and (group.get("overrides") or group.get("algo")):
