@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import functools
-import itertools
 import json
 import re
 import shutil
@@ -194,20 +193,6 @@ def decomposition_seed0(cell: str, seed: int = 0) -> dict[str, float]:
     return {**reports.run_metrics(run), "actor_loss": float(run["actor_loss"][-1])}
 
 
-def decomposition_seed0_effects() -> dict[str, float]:
-    """Seed 0's main effects and network x actor-loss interaction over the eight corners, pp (factorial_report's weights)."""
-    loaded = load("decomposition")
-    by_levels = {tuple(str(g["levels"][f]) for f in loaded.factors): str(g["name"]) for g in loaded.groups}
-    corners = [by_levels[corner] for corner in itertools.product(*loaded.factors.values())]
-    values = np.array([decomposition_seed0(cell)["success"] for cell in corners])
-    k = len(loaded.factors)
-    signs = np.array([[1.0 if (i >> (k - 1 - f)) & 1 else -1.0 for f in range(k)] for i in range(2**k)])
-    effects = {name: 100 * float(signs[:, f] @ values) / 2 ** (k - 1) for f, name in enumerate(loaded.factors)}
-    network, loss = list(loaded.factors).index("network"), list(loaded.factors).index("actor_loss")
-    effects["network x actor_loss"] = 100 * float((signs[:, network] * signs[:, loss]) @ values) / 2 ** (k - 2)
-    return effects
-
-
 def fetch_sb3_sentence() -> list[str]:
     """SB3's TD3+HER on FetchReach: seed 1 at epoch 8 and at its end, seeds 2 and 0, and how far 2 and 0 are behind."""
     sb3 = runs("fetch", "FetchReach-v4", "sb3_td3_her")
@@ -306,56 +291,13 @@ CLAIMS = [
             f"{wall('reach', REACH, 'td3_her', 2):.1f}",
         ],
     ),
-    # decomposition, seed 0 (a study still running: its block's numbers change as seeds land, seed 0's do not)
+    # decomposition: single seeds the block's means do not show
     Claim(
-        "the paper's loss alone takes the success rate from {} to {} (final-step success {} to {}), above CONTHER's agent "
-        "on a window of one ({})",
-        lambda: [
-            f"{decomposition_seed0('mlp-td3-delayed')['success']:.3f}",
-            f"{decomposition_seed0('mlp-paper-delayed')['success']:.3f}",
-            f"{decomposition_seed0('mlp-td3-delayed')['final']:.2f}",
-            f"{decomposition_seed0('mlp-paper-delayed')['final']:.2f}",
-            f"{decomposition_seed0('transformer-paper-episode')['success']:.3f}",
-        ],
+        "seed 0's actor loss ending at {} and {} by epoch 25",
+        lambda: [f"{decomposition_seed0(f'transformer-td3-{t}')['actor_loss']:+.1f}" for t in ("episode", "delayed")],
     ),
     Claim(
-        "(MLP {} and {}, transformer on one token {} and {}, with per-episode and delayed targets)",
-        lambda: [
-            f"{decomposition_seed0(c)['success']:.3f}"
-            for c in ("mlp-paper-episode", "mlp-paper-delayed", "transformer-paper-episode", "transformer-paper-delayed")
-        ],
-    ),
-    Claim(
-        "under either target schedule ({} and {}; actor loss climbing to {} and {} by epoch 25",
-        lambda: (
-            [f"{decomposition_seed0(f'transformer-td3-{t}')['success']:.3f}" for t in ("episode", "delayed")]
-            + [f"{decomposition_seed0(f'transformer-td3-{t}')['actor_loss']:+.1f}" for t in ("episode", "delayed")]
-        ),
-    ),
-    Claim(
-        "where the MLP gets {}-{}",
-        lambda: [f"{x:.2f}" for x in sorted(decomposition_seed0(f"mlp-td3-{t}")["success"] for t in ("delayed", "episode"))],
-    ),
-    Claim(
-        "seed 0: actor loss {} points (paper's minus TD3's), network {} (transformer minus MLP, all of it from the two "
-        "TD3-loss corners: a network x loss interaction of {}), targets {} (once per episode minus delayed)",
-        lambda: [
-            f"{decomposition_seed0_effects()[k]:+.1f}" for k in ("actor_loss", "network", "network x actor_loss", "targets")
-        ],
-    ),
-    Claim(
-        "with TD3's loss and targets: {} against {} on seed 0",
-        lambda: [f"{decomposition_seed0(c)['success']:.3f}" for c in ("mlp_ln-td3-delayed", "mlp-td3-delayed")],
-    ),
-    Claim(
-        "with the paper's loss and per-episode targets, {} against {}, and with delayed targets {} against {}",
-        lambda: [
-            f"{decomposition_seed0(c)['success']:.3f}"
-            for c in ("mlp_ln-paper-episode", "mlp-paper-episode", "mlp_ln-paper-delayed", "mlp-paper-delayed")
-        ],
-    ),
-    Claim(
-        "Seed 1 disagrees there: the transformer on one token with TD3's loss and delayed targets reached {}",
+        "seed 1 of the delayed corner reached {} where seeds 0 and 2 stay near zero",
         lambda: [f"{decomposition_seed0('transformer-td3-delayed', seed=1)['success']:.3f}"],
     ),
     # tqc
@@ -417,20 +359,6 @@ CLAIMS = [
             f"{mean_wall('trajectory', SINUSOID, 'conther_v1') / mean_wall('trajectory', SINUSOID, 'td3_her'):.2f}",
             f"{mean_wall('trajectory', SINUSOID, 'conther_v1'):.1f}",
             f"{mean_wall('trajectory', SINUSOID, 'td3_her'):.1f}",
-        ],
-    ),
-    Claim(
-        "and with delayed targets {} against {}: on seed 0 LayerNorm adds {} to {} points",
-        lambda: [
-            f"{decomposition_seed0('mlp_ln-paper-delayed')['success']:.3f}",
-            f"{decomposition_seed0('mlp-paper-delayed')['success']:.3f}",
-            *(
-                f"{gain:+.1f}"
-                for gain in sorted(
-                    100 * (decomposition_seed0(f"mlp_ln-{c}")["success"] - decomposition_seed0(f"mlp-{c}")["success"])
-                    for c in ("td3-delayed", "paper-episode", "paper-delayed")
-                )[::2]
-            ),
         ],
     ),
     # trajectory: UR3Spiral-v0
