@@ -294,7 +294,7 @@ CLAIMS = [
     # decomposition: single seeds the block's means do not show
     Claim(
         "seed 0's actor loss ending at {} and {} by epoch 25",
-        lambda: [f"{decomposition_seed0(f'transformer-td3-{t}')['actor_loss']:+.1f}" for t in ("episode", "delayed")],
+        lambda: [f"{decomposition_seed0(f'transformer-td3-{t}')['actor_loss']:+.1f}" for t in ("delayed", "episode")],
     ),
     Claim(
         "seed 1 of the delayed corner reached {} where seeds 0 and 2 stay near zero",
