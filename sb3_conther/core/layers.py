@@ -330,7 +330,9 @@ class ContextTransformerExtractor(BaseFeaturesExtractor):
 
     The tokens are the window's steps ``cat(observation, desired_goal)`` (``achieved_goal`` is not
     read); the output is the TrXL-I encoding of the last token, followed, with ``concat_last_step``
-    (CONTHER-v1), by the raw last-step token.
+    (CONTHER-v1), by the raw last-step token. Under ``ContextWindowWrapper(past_actions=True)`` each
+    step's observation ends with the action taken before it, so every token and the raw last-step
+    token hold that action too.
 
     Paper: https://arxiv.org/abs/2503.15895
 
