@@ -207,6 +207,24 @@ def test_td3_settings_are_td3_parameter_for_parameter(policy: str) -> None:
         assert th.equal(mine[name], reference[name]), name
 
 
+def test_window_of_one_trains_exactly_as_the_plain_dict() -> None:
+    """ContextWindowWrapper(context_len=0) is the unwrapped goal Dict, parameter for parameter after training."""
+    kwargs: dict[str, Any] = dict(
+        train_freq=(1, "episode"), gradient_steps=10, action_noise=NormalActionNoise(np.zeros(2), 0.2 * np.ones(2))
+    )
+    # One after the other: each constructor seeds the global generators that learn() then draws from.
+    windowed = make_model(0, **kwargs)
+    windowed.learn(400)
+    plain = make_model(None, **kwargs)
+    plain.learn(400)
+    assert windowed._n_updates == plain._n_updates > 100
+    assert windowed.observation_space["observation"].shape == (1, *plain.observation_space["observation"].shape)
+    mine, reference = windowed.policy.state_dict(), plain.policy.state_dict()
+    assert list(mine) == list(reference)
+    for name in mine:
+        assert th.equal(mine[name], reference[name]), name
+
+
 def test_unknown_target_update_is_refused() -> None:
     with pytest.raises(ValueError, match="target_update must be one of"):
         make_model(3, target_update="soft")
