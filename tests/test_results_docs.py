@@ -95,8 +95,8 @@ def block_problems(text: str) -> list[str]:
     for name in STUDIES:
         begin, end = reports.DOCS_BEGIN.format(name=name), reports.DOCS_END.format(name=name)
         if begin not in text:
-            # A study with no CSVs of its own yet may be absent: today ablations, circle_long and regimes
-            # (regimes' default group reuses reach's runs, its own have not started).
+            # A study with no CSVs of its own yet may be absent (one whose groups so far only reuse another
+            # study's runs, or that has not started).
             if has_csvs(name):
                 problems.append(
                     f"docs/results.md has no block for study {name}, whose results hold CSVs: restore it with {restore(name)}"
