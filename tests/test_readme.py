@@ -1,4 +1,4 @@
-"""The README as a user reads it: its quick start runs as written, and its results table is the recomputed one."""
+"""The README as a user reads it: its quick start runs as written, its results are the recomputed ones."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from pathlib import Path
 
 from sb3_conther import study
 from sb3_conther.experiments import report as reports
+from tests import test_results_docs as results_docs
 
 ROOT = Path(__file__).resolve().parent.parent
 README = (ROOT / "README.md").read_text()
@@ -38,6 +39,24 @@ def test_the_results_table_is_the_one_the_committed_csvs_give() -> None:
     )
 
 
+def test_every_figure_of_the_results_section_comes_from_the_csvs() -> None:
+    """
+    Each measured figure of the README's "Results" section, outside its generated table, is written as the
+    generated block of a study the section names shows it (docs/results.md's rule for its prose).
+    """
+    section = README.split("\n## Results\n", 1)[1].split("\n## ", 1)[0]
+    named = results_docs._named_studies(section)
+    assert "reach" in named and "regimes" in named, named
+    table = re.compile(r"<!-- table (\S+): begin .*?<!-- table \1: end -->", re.S)
+    masked = results_docs._masked(table.sub("", section))
+    problems = [
+        figure
+        for match in results_docs.FIGURE.finditer(masked)
+        if not any((figure := results_docs._normal(match.group())) in results_docs.generated_figures(name) for name in named)
+    ]
+    assert not problems, f"README figures not in the blocks of {named}: {problems}"
+
+
 def test_the_readmes_links_lead_to_files_in_the_repository() -> None:
     """Every relative link and image resolves to a file or folder of the checkout; the README stays short."""
     targets = re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", README)
@@ -45,4 +64,4 @@ def test_the_readmes_links_lead_to_files_in_the_repository() -> None:
     assert local, "no relative links found"
     for target in local:
         assert (ROOT / target).exists(), f"README links to {target}, which the repository does not have"
-    assert len(README.splitlines()) <= 150
+    assert len(README.splitlines()) <= 165
