@@ -23,6 +23,13 @@ groups:
     env_kwargs: {action_delay: 2}
     variants: [conther_v1]
     overrides: ["env_wrapper:[{'sb3_conther.ContextWindowWrapper': {'context_len': 6, 'past_actions': True}}]"]
+  # The control: a window of one holding the last action only (K=0 through the wrapper is td3_her's plain
+  # Dict, bit for bit), so that the window's share and the actions' share are told apart.
+  - name: delay2_actions_K0
+    task: UR3Reach-v0
+    env_kwargs: {action_delay: 2}
+    variants: [td3_her]
+    overrides: ["env_wrapper:[{'sb3_conther.ContextWindowWrapper': {'context_len': 0, 'past_actions': True}}]"]
   # The Markov control: the joint speeds in the observation. If the window only recovers them, K=0
   # here should match K=6 without them.
   - name: velocities
@@ -42,5 +49,7 @@ groups:
 contrasts:
   - [delay2_actions/conther_v1, delay2/conther_v1]
   - [delay2_actions/conther_v1, delay2/td3_her]
+  - [delay2_actions/conther_v1, delay2_actions_K0/td3_her]
+  - [delay2_actions_K0/td3_her, delay2/td3_her]
   - [velocities/td3_her, default/conther_v1]
   - [default/conther_v1, velocities/conther_v1]
