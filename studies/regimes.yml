@@ -23,8 +23,8 @@ groups:
     env_kwargs: {action_delay: 2}
     variants: [conther_v1]
     overrides: ["env_wrapper:[{'sb3_conther.ContextWindowWrapper': {'context_len': 6, 'past_actions': True}}]"]
-  # The control: a window of one holding the last action only (K=0 through the wrapper is td3_her's plain
-  # Dict, bit for bit), so that the window's share and the actions' share are told apart.
+  # The control: TD3+HER (K=0) with the last action in its one token, so that what the window adds
+  # is told apart from what the actions add.
   - name: delay2_actions_K0
     task: UR3Reach-v0
     env_kwargs: {action_delay: 2}
