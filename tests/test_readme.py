@@ -47,8 +47,9 @@ def test_every_figure_of_the_results_section_comes_from_the_csvs() -> None:
     section = README.split("\n## Results\n", 1)[1].split("\n## ", 1)[0]
     named = results_docs._named_studies(section)
     assert "reach" in named and "regimes" in named, named
-    table = re.compile(r"<!-- table (\S+): begin .*?<!-- table \1: end -->", re.S)
-    masked = results_docs._masked(table.sub("", section))
+    begin, end = reports.README_BEGIN.format(name="reach"), reports.README_END.format(name="reach")
+    head, rest = section.split(begin, 1)
+    masked = results_docs._masked(head + rest.split(end, 1)[1])
     problems = [
         figure
         for match in results_docs.FIGURE.finditer(masked)
