@@ -174,6 +174,14 @@ def table(rows: list[dict[str, Any]], context_len: int) -> str:
     return "\n".join([header, *(_row(row, context_len) for row in rows)])
 
 
+def provenance() -> str:
+    """The line under the table: which MuJoCo and torch made it (another MuJoCo release steps the arm a little differently)."""
+    import mujoco
+    import torch as th
+
+    return f"Computed with mujoco {mujoco.__version__}, torch {th.__version__}, numpy {np.__version__}."
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=[task[0] for task in conther_envs.TASKS])
@@ -187,7 +195,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         parser.error("--episodes must be >= 4 (a quarter of them are held out)")
     print(table([], args.context_len))
     rows = diagnose(args.tasks, SETTINGS, args.episodes, args.context_len, args.epochs, args.seed)
-    text = table(rows, args.context_len)
+    text = table(rows, args.context_len) + "\n\n" + provenance()
     if args.out:
         with open(args.out, "w") as file:
             file.write(text + "\n")

@@ -13,8 +13,10 @@ import sys
 import time
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
+import torch as th
 import yaml
 
 from sb3_conther import study
@@ -122,6 +124,11 @@ def test_a_resumed_runs_wall_time_is_scaled_to_the_whole_run_and_marked(tmp_path
     assert "| UR3Reach-v0/conther_v1/seed_0 | 25.0 | 35 |" in lines
     assert "| UR3Reach-v0/conther_v1/seed_1 | 25.0 (from 20 of 25 epochs, resumed) | 35 |" in lines  # 20 min x 25/20
     assert "| UR3Reach-v0/conther_v1/seed_2 | 50.0 | 35 |" in lines
+    assert not any("MuJoCo" in line for line in lines)  # none recorded: nothing said
+    # Runs of 0.4.0 on record their library versions; the table then counts the MuJoCo releases.
+    info = json.loads((folder / "seed_0.json").read_text())
+    (folder / "seed_0.json").write_text(json.dumps({**info, "versions": {"mujoco": "4.2.0"}}))
+    assert reports.compute_table(loaded).splitlines()[-1] == "MuJoCo of the runs: 4.2.0 (1), not recorded (2)."
 
 
 def test_the_papers_headline_numbers_are_quoted_for_point_reaching_only(tmp_path: Path) -> None:
@@ -179,6 +186,7 @@ def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
         compute = json.loads((results / variant / "seed_0.json").read_text())
         assert compute["wall_s"] > 0 and compute["matmul_gflops"] > 0
         assert compute["epochs"] == compute["epochs_timed"] == 2  # trained in one go
+        assert compute["versions"]["mujoco"] == mujoco.__version__ and compute["versions"]["torch"] == th.__version__
         (config,) = (runs / "grid" / "UR3Reach-v0" / variant / "seed_0").glob("*/*/UR3Reach-v0/config.yml")
         settings = dict(yaml.load(config.read_text(), Loader=yaml.UnsafeLoader))
         assert settings["gamma"] == 0.9 and settings["batch_size"] == 32, settings  # group, then study overrides

@@ -14,6 +14,7 @@ import json
 import math
 import os
 import warnings
+from collections import Counter
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -379,15 +380,21 @@ def plot_cells(study: Study, out: Path) -> Path | None:
 def compute_table(study: Study) -> str:
     """Wall time and machine speed per finished run, from the ``.json`` files beside the CSVs."""
     lines = ["| run | wall time (min) | matmul GFLOP/s at its start |", "|---|---|---|"]
+    mujoco: Counter[str] = Counter()
     for path in sorted(study.results.glob("*/*/seed_*.json")):
         info = json.loads(path.read_text())
+        mujoco[info.get("versions", {}).get("mujoco", "not recorded")] += 1
         key = f"{path.parent.parent.name}/{path.parent.name}/{path.stem}"
         wall = f"{info['wall_s'] / 60:.1f}"
         epochs, timed = info.get("epochs"), info.get("epochs_timed")
         if epochs and timed and timed < epochs:  # resumed: scaled to the whole run, and said so
             wall = f"{info['wall_s'] / 60 * epochs / timed:.1f} (from {timed} of {epochs} epochs, resumed)"
         lines.append(f"| {key} | {wall} | {info['matmul_gflops']:.0f} |")
-    return "\n".join(lines) if len(lines) > 2 else ""
+    if len(lines) == 2:
+        return ""
+    if set(mujoco) != {"not recorded"}:  # runs of 0.4.0 and later record it; say it once it is known
+        lines.append("\nMuJoCo of the runs: " + ", ".join(f"{name} ({count})" for name, count in sorted(mujoco.items())) + ".")
+    return "\n".join(lines)
 
 
 def report(study: Study, last: int = 5) -> str:

@@ -309,6 +309,17 @@ def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
     return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
 
 
+#: The distributions whose releases change a run's numbers; each run's JSON records their versions.
+RECORDED = ("sb3-conther", "torch", "stable-baselines3", "mujoco", "gymnasium", "numpy")
+
+
+def library_versions() -> dict[str, str]:
+    """The installed versions of :data:`RECORDED` (MuJoCo 4.2.0, for one, steps the UR3 differently from 4.1.0)."""
+    from importlib.metadata import version
+
+    return {name: version(name) for name in RECORDED}
+
+
 def run_cell(
     study: Study,
     cell: Cell,
@@ -360,7 +371,8 @@ def run_cell(
         # A resumed run's wall time covers the epochs after its checkpoint only: say how many.
         epochs = len(values["epoch"])
         info = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads, "epochs": epochs}
-        compute.write_text(json.dumps({**info, "epochs_timed": epochs - resumes_from}) + "\n")
+        info.update(epochs_timed=epochs - resumes_from, versions=library_versions())
+        compute.write_text(json.dumps(info) + "\n")
     return value
 
 
