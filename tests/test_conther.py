@@ -201,10 +201,15 @@ def test_td3_settings_are_td3_parameter_for_parameter(policy: str) -> None:
     theirs = TD3(policy, make_env(context_len), **kwargs)
     theirs.learn(400)
     assert ours._n_updates == theirs._n_updates > 100
-    mine, reference = ours.policy.state_dict(), theirs.policy.state_dict()
-    assert list(mine) == list(reference)
+    assert_same_parameters(ours, theirs)
+
+
+def assert_same_parameters(model: BaseAlgorithm, reference: BaseAlgorithm) -> None:
+    """Both policies hold the same tensors under the same names, bit for bit."""
+    mine, theirs = model.policy.state_dict(), reference.policy.state_dict()
+    assert list(mine) == list(theirs)
     for name in mine:
-        assert th.equal(mine[name], reference[name]), name
+        assert th.equal(mine[name], theirs[name]), name
 
 
 def test_window_of_one_trains_exactly_as_the_plain_dict() -> None:
@@ -219,10 +224,7 @@ def test_window_of_one_trains_exactly_as_the_plain_dict() -> None:
     plain.learn(400)
     assert windowed._n_updates == plain._n_updates > 100
     assert windowed.observation_space["observation"].shape == (1, *plain.observation_space["observation"].shape)
-    mine, reference = windowed.policy.state_dict(), plain.policy.state_dict()
-    assert list(mine) == list(reference)
-    for name in mine:
-        assert th.equal(mine[name], reference[name]), name
+    assert_same_parameters(windowed, plain)
 
 
 def test_unknown_target_update_is_refused() -> None:
