@@ -107,8 +107,21 @@ class Study:
     def run(self, cell: Cell, threads: int = 1, progress: bool = False) -> Run:
         """The training process of ``cell`` under this study's protocol."""
         overrides = (*self.overrides, *cell.overrides)
-        return Run(cell.task, cell.variant, cell.seed, cell.algo, cell.epochs, self.hyperparams, self.episodes_per_epoch,
-                   self.eval_episodes, cell.env_kwargs, overrides, self.stop_when_solved, threads, progress)  # fmt: skip
+        return Run(
+            task=cell.task,
+            variant=cell.variant,
+            seed=cell.seed,
+            algo=cell.algo,
+            epochs=cell.epochs,
+            hyperparams=self.hyperparams,
+            episodes_per_epoch=self.episodes_per_epoch,
+            eval_episodes=self.eval_episodes,
+            env_kwargs=cell.env_kwargs,
+            overrides=overrides,
+            stop_when_solved=self.stop_when_solved,
+            threads=threads,
+            progress=progress,
+        )
 
     def group_results(self, group: str) -> Path:
         """The folder of a group's CSVs: ``<results>/<group>``, or the other study's folder it reuses."""
