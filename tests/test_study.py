@@ -319,6 +319,39 @@ def test_a_dead_workers_run_is_resumed_by_another_once(tmp_path: Path) -> None:
     assert queue_rows(spec, storage) == {"UR3Reach-v0/conther_v1/seed_5": ("complete", 2)}
 
 
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the training process through /proc")
+def test_ctrl_c_gives_the_run_back_at_once_and_the_same_command_continues_it(tmp_path: Path) -> None:
+    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [6]}]
+    spec = write_study(tmp_path, "stop", groups, 3)
+    runs = tmp_path / "runs"
+    # A grace period longer than the test: the run can come back only by being given back.
+    command = [sys.executable, "-m", "sb3_conther.study", "run", str(spec), "--runs", str(runs), "--workers", "1"]
+    command += ["--heartbeat", "1", "--grace", "3600"]
+    pipes = dict(stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = subprocess.Popen(command, env=ENV, start_new_session=True, **pipes)
+    run = runs / "stop" / "UR3Reach-v0" / "conther_v1" / "seed_6"
+    deadline = time.monotonic() + 600
+    while not (run / "checkpoints" / "epoch_0001").is_dir():
+        assert first.poll() is None, first.communicate()
+        assert time.monotonic() < deadline, "no checkpoint within 10 minutes"
+        time.sleep(0.05)
+    os.killpg(first.pid, signal.SIGINT)  # Ctrl-C in a terminal: the command, its worker and its training
+    out, err = first.communicate(timeout=60)
+    assert first.returncode != 0
+    assert "stopped: the runs in training went back to the queue" in err, out[-2000:] + err[-2000:]
+    assert "UR3Reach-v0/conther_v1/seed_6: interrupted; given back to the queue" in out, out[-2000:] + err[-2000:]
+    assert not _processes_mentioning(str(run))  # stopped before the run was given back
+    storage = study.default_storage(study.Study.load(spec), runs)
+    assert queue_rows(spec, storage) == {"UR3Reach-v0/conther_v1/seed_6": ("waiting", 0)}  # no attempt spent
+    again = cli(*command[3:], timeout=600)
+    assert "1 of 1 runs finished" in again.stdout
+    resumed = re.findall(r"sb3_conther: resuming from the end of epoch (\d+)", (run / "train.log").read_text())
+    assert len(resumed) == 1 and resumed[0] in {"1", "2"}
+    rows = list(csv.DictReader(open(tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_6.csv")))
+    assert [row["episodes"] for row in rows] == ["2", "4", "6"]
+    assert queue_rows(spec, storage) == {"UR3Reach-v0/conther_v1/seed_6": ("complete", 1)}
+
+
 def test_committed_results_match_the_published_tables() -> None:
     """
     docs/results.md's study blocks are, line for line, what `study report --docs` writes from the committed CSVs

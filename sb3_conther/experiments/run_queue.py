@@ -237,6 +237,17 @@ class RunQueue:
         """Mark the run failed (not queued again until ``enqueue``) if ``claim`` still holds it."""
         return self._update_held(claim, state="failed", note=note[-2000:], owner=None)
 
+    def release(self, claim: Claim) -> bool:
+        """
+        Give the run back to its place in the queue, if ``claim`` still holds it (its worker was stopped).
+
+        The claim does not count as an attempt, and the next worker takes the run at once, without
+        waiting for the grace period to pass.
+        """
+        return self._update_held(
+            claim, state="waiting", owner=None, attempts=RUNS.c.attempts - 1, note="given back by its stopped worker"
+        )
+
     def reap(self) -> int:
         """Queue again (or fail, past ``max_attempts``) every run whose holder stopped beating; how many."""
         stale = sa.update(RUNS).where(self._this_study(), RUNS.c.state == "running", RUNS.c.beat_at < self._now() - self.grace)

@@ -185,21 +185,37 @@ class RunStopped(RuntimeError):
 
 
 def _wait(process: subprocess.Popen, should_stop: Callable[[], str | None] | None) -> int:
-    """Wait for ``process``; stop it (SIGTERM, then SIGKILL after 5 s) as soon as ``should_stop`` gives a reason."""
-    while should_stop is not None:
-        try:
-            return process.wait(timeout=0.5)
-        except subprocess.TimeoutExpired:
-            reason = should_stop()
-            if reason is not None:
-                process.terminate()
-                try:
-                    process.wait(timeout=5)
-                except subprocess.TimeoutExpired:
-                    process.kill()
-                    process.wait()
-                raise RunStopped(reason) from None
-    return process.wait()
+    """
+    Wait for ``process``; stop it as soon as ``should_stop`` gives a reason, or when this wait is interrupted.
+
+    Interrupted (Ctrl-C, or a signal turned into KeyboardInterrupt), the process is stopped before the
+    interruption goes on, so that whoever continues the run is the only one writing its folder.
+    """
+    try:
+        while should_stop is not None:
+            try:
+                return process.wait(timeout=0.5)
+            except subprocess.TimeoutExpired:
+                reason = should_stop()
+                if reason is not None:
+                    _stop(process)
+                    raise RunStopped(reason) from None
+        return process.wait()
+    except BaseException:
+        _stop(process)
+        raise
+
+
+def _stop(process: subprocess.Popen) -> None:
+    """SIGTERM, then SIGKILL after 5 s; return once it has ended."""
+    if process.poll() is not None:
+        return
+    process.terminate()
+    try:
+        process.wait(timeout=5)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
 
 
 def padded(runs: Sequence[dict[str, np.ndarray]]) -> list[dict[str, np.ndarray]]:

@@ -14,8 +14,9 @@ checkpointed at every epoch end; once finished, its ``epochs.csv`` is copied to
 
 The queue (:mod:`~sb3_conther.experiments.run_queue`) is sqlite in ``<runs>/<study>`` by default, or a
 PostgreSQL server several machines reach (``pip install 'sb3-conther[cluster]'``). A dead worker's run
-goes back to its place in the queue once its beat is older than the grace period, and continues from its
-last epoch checkpoint (on any machine, with the run folders on a shared file system). The training
+goes back to its place in the queue once its beat is older than the grace period, a stopped one's
+(Ctrl-C, SIGTERM) at once, and continues from its last epoch checkpoint (on any machine, with the run
+folders on a shared file system). The training
 process ends with its worker (:func:`sb3_conther.zoo.exit_with_parent`), and is stopped when its
 worker loses the run or cannot reach the database for ``grace - heartbeat`` seconds.
 
@@ -30,6 +31,7 @@ import argparse
 import contextlib
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -450,6 +452,11 @@ def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs
     except runner.RunStopped as stopped:
         print(f"[{study.name}] {claim.key}: stopped, {stopped}; nothing of it is written to the results", flush=True)
         return False
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM in a worker process: its training has been stopped
+        with contextlib.suppress(OperationalError):  # out of reach: the run is reaped after the grace period
+            if queue.release(claim):
+                print(f"[{study.name}] {claim.key}: interrupted; given back to the queue", flush=True)
+        raise
     except RuntimeError as error:
         with contextlib.suppress(OperationalError):  # the database is out of reach: the run is reaped and tried again
             queue.fail(claim, str(error))
@@ -556,8 +563,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         queue = open_queue(study, storage, args.heartbeat, args.grace)
     except ValueError as error:
         raise SystemExit(str(error)) from None
+    for signum in (signal.SIGINT, signal.SIGTERM):  # a worker that is terminated gives its run back, as on Ctrl-C
+        signal.signal(signum, _interrupt)
     if args.command == "work":
-        finished = work(study, storage, args.runs, only=args.only)
+        try:
+            finished = work(study, storage, args.runs, only=args.only)
+        except KeyboardInterrupt:
+            raise SystemExit(130) from None
         print(f"[{study.name}] worker {worker_name()}: {finished} runs finished")
         return
     added = enqueue(study, queue, args.only)
@@ -568,11 +580,34 @@ def main(argv: Sequence[str] | None = None) -> None:
     worker = [sys.executable, "-m", "sb3_conther.study", "work", str(args.study), "--runs", str(args.runs)]
     worker += ["--storage", storage, *(["--only", *args.only] if args.only else [])]
     processes = [subprocess.Popen(worker) for _ in range(max(1, args.workers))]
-    codes = [process.wait() for process in processes]
+    try:
+        codes = [process.wait() for process in processes]
+    except KeyboardInterrupt:
+        for process in processes:
+            if process.poll() is None:
+                process.terminate()  # a worker given Ctrl-C too is already giving its run back: no harm
+        for process in processes:
+            process.wait()
+        raise SystemExit(
+            f"[{study.name}] stopped: the runs in training went back to the queue, each to continue from its "
+            "last epoch checkpoint; run the same command again to continue"
+        ) from None
     print(report(study))
     print(status(study, storage, args.runs))
     if any(codes):
         raise SystemExit(f"a worker exited with {codes}; run the same command again to continue")
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    """
+    SIGTERM as Ctrl-C: the run in training is stopped and given back to the queue (``_train_claimed``).
+
+    Once: a second signal (Ctrl-C reaches ``run`` and its workers, then ``run`` stops them too) must not
+    cut short the stopping of the first.
+    """
+    for ignored in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(ignored, signal.SIG_IGN)
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":
