@@ -179,6 +179,10 @@ def test_the_reordering_interleaving_replayed_trains_nothing_twice_and_completes
     c, d = queue.claim("c:4"), queue.claim("d:5")
     assert c is not None and d is not None and (c.key, d.key) == (keys[2], keys[3]) and c.token == dead.token + 1
     assert not queue.complete(dead, 1.0) and queue.complete(c, 0.5)
+    # A stopped worker gives its run back (only the holder can), and the next claim takes it at once.
+    assert not queue.release(dead) and queue.release(d)
+    e = queue.claim("e:6")
+    assert e is not None and e.key == keys[3] and e.token == d.token + 1
     assert queue_rows(spec, postgres) == {
         keys[0]: ("running", 1),
         keys[1]: ("running", 1),
