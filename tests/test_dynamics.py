@@ -150,10 +150,10 @@ def test_diagnoses_defaults_are_the_published_tables_settings() -> None:
     assert numbers[0] == pytest.approx(row["reversal_left"], abs=0.005)
     # Both shares come from an MLP fitted with Adam. Rollouts that differ in their last digits (another
     # CPU's kernels, another MuJoCo release: 4.2.0 steps the arm about 1e-4 differently from 4.1.0)
-    # refit it as another seed would, and over MLP seeds 0-5 this row's window share spans
-    # 0.196-0.227 (last step 0.228-0.245). So to 0.03, about three of those seeds' standard deviations.
+    # refit it as another seed would: over MLP seeds 0-5 this row's window share spans 0.196-0.227
+    # (last step 0.228-0.245), and the published one is seed 0's. So to 0.04, the whole span.
     made_with = re.search(r"mujoco ([0-9.]+)", published)
-    assert numbers[1:] == pytest.approx([row["last_step"], row["window"]], abs=0.03), (
+    assert numbers[1:] == pytest.approx([row["last_step"], row["window"]], abs=0.04), (
         f"docs/diagnose.md was computed with mujoco {made_with[1] if made_with else '(not recorded)'}: "
         "if this MuJoCo steps the arm differently, regenerate it with `python -m conther_envs.diagnose --out docs/diagnose.md`"
     )

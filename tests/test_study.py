@@ -21,7 +21,7 @@ import yaml
 
 from sb3_conther import study
 from sb3_conther.experiments import report as reports
-from sb3_conther.experiments.runs import read_epochs
+from sb3_conther.experiments.runs import find_epochs, read_epochs
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -129,6 +129,14 @@ def test_a_resumed_runs_wall_time_is_scaled_to_the_whole_run_and_marked(tmp_path
     info = json.loads((folder / "seed_0.json").read_text())
     (folder / "seed_0.json").write_text(json.dumps({**info, "versions": {"mujoco": "4.2.0"}}))
     assert reports.compute_table(loaded).splitlines()[-1] == "MuJoCo of the runs: 4.2.0 (1), not recorded (2)."
+
+
+def test_the_newest_start_of_a_resumed_run_is_found_by_its_number(tmp_path: Path) -> None:
+    for start in (1, 2, 9, 10):  # rl_zoo3's <env>_<n>, one per start
+        (tmp_path / "conther" / f"UR3Reach-v0_{start}").mkdir(parents=True)
+        (tmp_path / "conther" / f"UR3Reach-v0_{start}" / "epochs.csv").write_text(f"epoch\n{start}\n")
+    found = find_epochs(tmp_path)
+    assert found is not None and found.parent.name == "UR3Reach-v0_10"
 
 
 def test_the_papers_headline_numbers_are_quoted_for_point_reaching_only(tmp_path: Path) -> None:
@@ -335,12 +343,14 @@ def test_ctrl_c_gives_the_run_back_at_once_and_the_same_command_continues_it(tmp
         assert first.poll() is None, first.communicate()
         assert time.monotonic() < deadline, "no checkpoint within 10 minutes"
         time.sleep(0.05)
-    os.killpg(first.pid, signal.SIGINT)  # Ctrl-C in a terminal: the command, its worker and its training
+    # SIGTERM to the command alone (Ctrl-C in a terminal reaches its worker and training as well): the
+    # command stops its worker, and the worker its training, before it gives the run back.
+    os.kill(first.pid, signal.SIGTERM)
     out, err = first.communicate(timeout=60)
     assert first.returncode != 0
-    assert "stopped: the runs in training went back to the queue" in err, out[-2000:] + err[-2000:]
+    assert "stopped; each worker said above what became of its run" in err, out[-2000:] + err[-2000:]
     assert "UR3Reach-v0/conther_v1/seed_6: interrupted; given back to the queue" in out, out[-2000:] + err[-2000:]
-    assert not _processes_mentioning(str(run))  # stopped before the run was given back
+    assert not _processes_mentioning(str(run))  # the training ended with its worker, not a second later
     storage = study.default_storage(study.Study.load(spec), runs)
     assert queue_rows(spec, storage) == {"UR3Reach-v0/conther_v1/seed_6": ("waiting", 0)}  # no attempt spent
     again = cli(*command[3:], timeout=600)

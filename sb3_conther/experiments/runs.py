@@ -67,7 +67,13 @@ def run_dir(group_folder: Path, variant: str, seed: int) -> Path:
 
 def find_epochs(folder: Path) -> Path | None:
     """The newest rl_zoo3 run's ``epochs.csv`` in a run folder (a resumed run has one per start)."""
-    found = sorted(folder.glob("*/*/epochs.csv"))
+
+    def start(path: Path) -> tuple[str, int, str]:  # rl_zoo3 names them <env>_<n>: by n, so that _10 follows _9
+        name = path.parent.name
+        number = name.rpartition("_")[2]
+        return path.parent.parent.name, int(number) if number.isdigit() else -1, name
+
+    found = sorted(folder.glob("*/*/epochs.csv"), key=start)
     return found[-1] if found else None
 
 

@@ -329,10 +329,20 @@ RECORDED = ("sb3-conther", "torch", "stable-baselines3", "mujoco", "gymnasium", 
 
 
 def library_versions() -> dict[str, str]:
-    """The installed versions of :data:`RECORDED` (MuJoCo 4.2.0, for one, steps the UR3 differently from 4.1.0)."""
-    from importlib.metadata import version
+    """
+    The installed versions of :data:`RECORDED` (MuJoCo 4.2.0, for one, steps the UR3 differently from 4.1.0).
 
-    return {name: version(name) for name in RECORDED}
+    A resumed run's JSON holds those of its last start, the one its wall time covers.
+    """
+    from importlib.metadata import PackageNotFoundError, version
+
+    def installed(name: str) -> str:
+        try:
+            return version(name)
+        except PackageNotFoundError:  # run from a checkout without installing it: say so, do not fail the run
+            return "not installed"
+
+    return {name: installed(name) for name in RECORDED}
 
 
 def run_cell(
@@ -409,25 +419,35 @@ def work(
     cells = {cell.key: cell for cell in study.cells()}
     keys = [cell.key for cell in select(study, only)] if only else None
     owner = worker_name()
-    done = 0
-    while True:
-        try:
-            queue.reap()
-            claim = queue.claim(owner, keys)
-            idle = claim is None and queue.count("running", keys=keys) > 0
-        except OperationalError as error:  # the database is out of reach: wait for it, holding nothing
-            print(f"[{study.name}] {owner}: the queue is out of reach ({type(error).__name__}); retrying", flush=True)
-            time.sleep(poll)
-            continue
-        if claim is None:
-            if not idle:
-                return done
-            time.sleep(poll)
-        elif claim.key not in cells:
-            queue.fail(claim, f"the queue holds {claim.key}, which {study.name}'s study file no longer declares")
-        else:
-            print(f"[{study.name}] {claim.key}: started (claim {claim.token}, {owner})", flush=True)
-            done += _train_claimed(study, queue, claim, cells[claim.key], runs)
+    done, claim = 0, None
+    try:
+        while True:
+            try:
+                queue.reap()
+                claim = queue.claim(owner, keys)
+                idle = claim is None and queue.count("running", keys=keys) > 0
+            except OperationalError as error:  # the database is out of reach: wait for it, holding nothing
+                print(f"[{study.name}] {owner}: the queue is out of reach ({type(error).__name__}); retrying", flush=True)
+                time.sleep(poll)
+                continue
+            if claim is None:
+                if not idle:
+                    return done
+                time.sleep(poll)
+            elif claim.key not in cells:
+                queue.fail(claim, f"the queue holds {claim.key}, which {study.name}'s study file no longer declares")
+            else:
+                print(f"[{study.name}] {claim.key}: started (claim {claim.token}, {owner})", flush=True)
+                done += _train_claimed(study, queue, claim, cells[claim.key], runs)
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM in a worker process; any training has been stopped (runs._wait)
+        if claim is not None:  # the run it holds, if any (a finished one is no longer held: nothing happens)
+            try:
+                if queue.release(claim):
+                    print(f"[{study.name}] {claim.key}: interrupted; given back to the queue", flush=True)
+            except OperationalError:
+                print(f"[{study.name}] {claim.key}: interrupted; the queue is out of reach, so the run comes back "
+                      "once the grace period has passed", flush=True)  # fmt: skip
+        raise
 
 
 def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs: Path) -> bool:
@@ -452,11 +472,6 @@ def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs
     except runner.RunStopped as stopped:
         print(f"[{study.name}] {claim.key}: stopped, {stopped}; nothing of it is written to the results", flush=True)
         return False
-    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM in a worker process: its training has been stopped
-        with contextlib.suppress(OperationalError):  # out of reach: the run is reaped after the grace period
-            if queue.release(claim):
-                print(f"[{study.name}] {claim.key}: interrupted; given back to the queue", flush=True)
-        raise
     except RuntimeError as error:
         with contextlib.suppress(OperationalError):  # the database is out of reach: the run is reaped and tried again
             queue.fail(claim, str(error))
@@ -586,11 +601,16 @@ def main(argv: Sequence[str] | None = None) -> None:
         for process in processes:
             if process.poll() is None:
                 process.terminate()  # a worker given Ctrl-C too is already giving its run back: no harm
+        deadline = time.monotonic() + 60  # its training stops within 5 s; then one write to the queue
         for process in processes:
-            process.wait()
+            try:
+                process.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                process.kill()  # its run comes back after the grace period
+                process.wait()
         raise SystemExit(
-            f"[{study.name}] stopped: the runs in training went back to the queue, each to continue from its "
-            "last epoch checkpoint; run the same command again to continue"
+            f"[{study.name}] stopped; each worker said above what became of its run. Runs continue from their "
+            "last epoch checkpoint: run the same command again to continue"
         ) from None
     print(report(study))
     print(status(study, storage, args.runs))
@@ -602,11 +622,11 @@ def _interrupt(signum: int, frame: Any) -> None:
     """
     SIGTERM as Ctrl-C: the run in training is stopped and given back to the queue (``_train_claimed``).
 
-    Once: a second signal (Ctrl-C reaches ``run`` and its workers, then ``run`` stops them too) must not
-    cut short the stopping of the first.
+    Once: ``run``'s SIGTERM to a worker that Ctrl-C reached too must not cut short the stopping of the
+    first. A second Ctrl-C ends the process at once (its run then comes back after the grace period).
     """
-    for ignored in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(ignored, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_DFL)  # but a second Ctrl-C ends the process at once
     raise KeyboardInterrupt
 
 
