@@ -204,21 +204,20 @@ def _wait(process: subprocess.Popen, should_stop: Callable[[], str | None] | Non
             except subprocess.TimeoutExpired:
                 reason = should_stop()
                 if reason is not None:
-                    _stop(process)
-                    raise RunStopped(reason) from None
+                    raise RunStopped(reason) from None  # stopped below, as on an interruption
         return process.wait()
     except BaseException:
-        _stop(process)
+        stop(process)
         raise
 
 
-def _stop(process: subprocess.Popen) -> None:
-    """SIGTERM, then SIGKILL after 5 s; return once it has ended."""
+def stop(process: subprocess.Popen, grace: float = 5.0) -> None:
+    """SIGTERM, then SIGKILL after ``grace`` seconds; return once it has ended."""
     if process.poll() is not None:
         return
     process.terminate()
     try:
-        process.wait(timeout=5)
+        process.wait(timeout=grace)
     except subprocess.TimeoutExpired:
         process.kill()
         process.wait()

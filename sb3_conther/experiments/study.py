@@ -602,12 +602,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             if process.poll() is None:
                 process.terminate()  # a worker given Ctrl-C too is already giving its run back: no harm
         deadline = time.monotonic() + 60  # its training stops within 5 s; then one write to the queue
-        for process in processes:
-            try:
-                process.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                process.kill()  # its run comes back after the grace period
-                process.wait()
+        for process in processes:  # one still running by then is killed: its run comes back after the grace period
+            runner.stop(process, grace=max(0.0, deadline - time.monotonic()))
         raise SystemExit(
             f"[{study.name}] stopped; each worker said above what became of its run. Runs continue from their "
             "last epoch checkpoint: run the same command again to continue"
