@@ -340,11 +340,6 @@ CLAIMS = [
         "at the starts: CONTHER-v1 {}x and {}x TD3+HER's wall time",
         lambda: [f"{ratio('trajectory', CIRCLE, s):.2f}" for s in (1, 2)],
     ),
-    # ablations: relabel_next, seed 0
-    Claim(
-        "its success rate stays between {} and {} over all 25 epochs",
-        lambda: [f"{f(runs('ablations', 'relabel_next', 'conther_v1')[0]['success_rate']):.2f}" for f in (min, max)],
-    ),
     # trajectory: UR3Sinusoid-v0
     Claim(
         "CONTHER-v1 {}, {} and {}, TD3+HER {}, {} and {} ({}, {} and {} points)",
@@ -382,6 +377,13 @@ CLAIMS = [
             f"{ratio('trajectory', SPIRAL, 1):.2f}",
             *(f"{wall('trajectory', SPIRAL, v, s):.1f}" for s in (1, 0) for v in ("conther_v1", "td3_her")),
         ],
+    ),
+    # ablations: relabel_next, seed 0
+    Claim(
+        "its success rate stays between {} and {} over all {} epochs",
+        lambda: (lambda rate: [f"{rate.min():.2f}", f"{rate.max():.2f}", str(len(rate))])(
+            runs("ablations", "relabel_next", "conther_v1")[0]["success_rate"]
+        ),
     ),
 ]
 
