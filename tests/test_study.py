@@ -248,6 +248,42 @@ def test_committed_csvs_decide_what_is_queued_and_only_selects_runs(tmp_path: Pa
     assert result.returncode == 2 and "matches none of study kept's 6 runs" in result.stderr
 
 
+class _DiedAfterCompleting(BaseException):
+    """The worker's process ending right after the queue marked its run complete."""
+
+
+def test_a_worker_dead_between_completing_and_writing_leaves_results_the_next_start_moves_in(tmp_path: Path) -> None:
+    spec = write_study(tmp_path, "crash", [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [3]}], 2)
+    loaded, runs = study.Study.load(spec), tmp_path / "runs"
+    storage = study.default_storage(loaded, runs)
+    queue = study.open_queue(loaded, storage)
+    assert study.enqueue(loaded, queue) == ["UR3Reach-v0/conther_v1/seed_3"]
+    claim = queue.claim("dies:1")
+    assert claim is not None
+
+    def complete_then_die(value: float) -> bool:
+        assert queue.complete(claim, value)
+        raise _DiedAfterCompleting
+
+    with pytest.raises(_DiedAfterCompleting):
+        study.run_cell(loaded, loaded.cells()[0], runs, publish=complete_then_die)
+    results = tmp_path / "results" / "UR3Reach-v0" / "conther_v1"
+    assert sorted(path.name for path in results.iterdir()) == ["seed_3.csv.pending", "seed_3.json.pending"]
+    assert not study.committed(loaded, loaded.cells()[0])
+    assert queue_rows(spec, storage) == {"UR3Reach-v0/conther_v1/seed_3": ("complete", 1)}
+    assert reports.read_results(results.parent, 2) == ({}, [])  # the report reads no staged file
+    # The next start moves them in and trains nothing: the run folder keeps its one rl_zoo3 start.
+    again = cli("run", str(spec), "--runs", str(runs), "--workers", "1")
+    assert "queued 0 runs" in again.stdout and "1 of 1 runs finished" in again.stdout, again.stdout[-2000:]
+    assert sorted(path.name for path in results.iterdir()) == ["seed_3.csv", "seed_3.json"]
+    folder = runs / "crash" / "UR3Reach-v0" / "conther_v1" / "seed_3"
+    (trained,) = folder.glob("*/*/epochs.csv")
+    assert (results / "seed_3.csv").read_text() == trained.read_text()
+    assert [row["epoch"] for row in csv.DictReader(open(results / "seed_3.csv"))] == ["1", "2"]
+    compute = json.loads((results / "seed_3.json").read_text())
+    assert compute["epochs"] == compute["epochs_timed"] == 2 and compute["wall_s"] > 0
+
+
 def test_a_dead_workers_run_goes_back_to_its_place_in_the_queue(tmp_path: Path) -> None:
     spec = write_study(tmp_path, "order", [{"task": "UR3Reach-v0", "variants": ["conther_v1", "td3_her"], "seeds": [0, 1]}], 2)
     loaded = study.Study.load(spec)

@@ -15,7 +15,8 @@ rule that keeps a run from being lost or trained twice is one atomic statement, 
 - **Reap.** A running row whose last beat is older than the grace period goes back to ``waiting``
   (``failed`` after ``max_attempts`` claims), in its place in the study's order.
 - **Complete.** Only the token holder's update marks a run complete; only after it matches does the
-  worker copy the run's results, so they are written once.
+  worker move the run's results, staged beside them before the update, into place, so they are written
+  once. Staged results of a complete run whose worker died before moving them come in at the next start.
 
 Times are the database server's clock, so machines whose clocks differ agree on what is stale. The
 heartbeat and grace are stored with the study when it is first opened; opening it with others is refused.

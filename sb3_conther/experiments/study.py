@@ -302,13 +302,40 @@ def select(study: Study, only: Sequence[str] | None) -> list[Cell]:
     return chosen
 
 
+def staged(path: Path) -> Path:
+    """Where a run's result file waits until the queue has marked the run complete (``seed_0.csv.pending``)."""
+    return path.with_name(path.name + ".pending")
+
+
+def recover(study: Study, queue: RunQueue) -> list[str]:
+    """
+    Move into the results the staged files of every run the queue holds complete but the results lack; their keys.
+
+    A worker stages a finished run's CSV and JSON, marks the run complete, then moves them in: one that
+    died between the last two steps left them staged, and they come in here, with nothing trained again.
+    """
+    rows, moved = queue.rows(), []
+    for cell in study.cells():
+        written = study.results_csv(cell)
+        if rows.get(cell.key, {}).get("state") != "complete" or not staged(written).is_file() or committed(study, cell):
+            continue
+        compute = written.with_suffix(".json")
+        if staged(compute).is_file():
+            os.replace(staged(compute), compute)
+        os.replace(staged(written), written)  # last: the CSV is what says the run is in the results
+        moved.append(cell.key)
+    return moved
+
+
 def enqueue(study: Study, queue: RunQueue, only: Sequence[str] | None = None) -> list[str]:
     """
     Queue every run (of those ``only`` selects) that is neither finished nor in the queue; return their keys.
 
     A run is finished when the results hold all its epochs: a new machine queues only what the CSVs lack.
-    Runs another study holds (``reuse``) are never queued; failed runs are queued again.
+    Runs another study holds (``reuse``) are never queued; failed runs are queued again. Results left
+    staged by a worker that died after completing its run are moved in first (:func:`recover`).
     """
+    recover(study, queue)
     ranks = {cell.key: rank for rank, cell in enumerate(study.cells())}
     wanted = [cell.key for cell in select(study, only) if cell.group not in study.reused and not committed(study, cell)]
     return queue.enqueue(wanted, ranks)
@@ -360,8 +387,8 @@ def run_cell(
 
     :param runs: The folder of the study's run folders (``--runs``).
     :param should_stop: Polled while the run trains; a reason stops the training (``runs.RunStopped``).
-    :param publish: Called with the success rate once the run has finished, before its CSV is copied into
-        the results; False keeps the results as they are (a worker that no longer holds the run).
+    :param publish: Called with the success rate once the run has finished and its CSV is staged beside the
+        results (:func:`staged`); True moves it in, False discards it (a worker that no longer holds the run).
     :param progress: Train in the foreground, with rl_zoo3's progress bar.
     :param say: Told what became of the run (trained, kept).
     """
@@ -387,17 +414,24 @@ def run_cell(
     if found is None or not runner.complete(values, cell.epochs, study.stop_when_solved):
         raise RuntimeError(f"{cell.key}: {len(values.get('epoch', []))} of {cell.epochs} epochs after training; see {folder}")
     value = float(np.mean(values["success_rate"][-5:]))
-    if publish is not None and not publish(value):
-        return value
+    # Staged first, moved in once published: a worker that dies between the two leaves them for recover().
     written.parent.mkdir(parents=True, exist_ok=True)
-    written.write_text(found.read_text())
     compute = written.with_suffix(".json")
+    files = [written]
+    staged(written).write_text(found.read_text())
     if "trained" in message or not compute.is_file():  # a kept run keeps the compute of its training
         # A resumed run's wall time covers the epochs after its checkpoint only: say how many.
         epochs = len(values["epoch"])
         info = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads, "epochs": epochs}
         info.update(epochs_timed=epochs - resumes_from, versions=library_versions())
-        compute.write_text(json.dumps(info) + "\n")
+        staged(compute).write_text(json.dumps(info) + "\n")
+        files.insert(0, compute)  # the CSV goes in last: it is what says the run is in the results
+    if publish is not None and not publish(value):
+        for path in files:
+            staged(path).unlink(missing_ok=True)
+        return value
+    for path in files:
+        os.replace(staged(path), path)
     return value
 
 
@@ -416,6 +450,7 @@ def work(
     With nothing to take, a worker waits while others run: one of their runs may go stale and come back.
     """
     queue = open_queue(study, storage, heartbeat, grace)
+    recover(study, queue)
     cells = {cell.key: cell for cell in study.cells()}
     keys = [cell.key for cell in select(study, only)] if only else None
     owner = worker_name()
