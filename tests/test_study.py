@@ -598,7 +598,12 @@ def test_status_before_any_run_stores_nothing_and_live_beats_keep_the_run(tmp_pa
     # At the smallest grace allowed (two heartbeats) a live worker keeps its run: never lost while it beats.
     from sb3_conther.experiments.run_queue import Heartbeat
 
-    beats = Heartbeat(queue, claim)
+    done = iter([1, 1, 1, 1])  # the run's epochs at each beat; then its folder is caught mid-write
+
+    def progress() -> int:
+        return next(done)  # StopIteration after four beats: a beat must still go through without them
+
+    beats = Heartbeat(queue, claim, progress)
     try:
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline:
@@ -607,3 +612,42 @@ def test_status_before_any_run_stores_nothing_and_live_beats_keep_the_run(tmp_pa
     finally:
         beats.stop()
     assert queue.reap() == 0 and queue.rows()[claim.key]["state"] == "running"
+    # The beats carried the epochs: status shows them with no run folder here (the run is on another machine).
+    assert queue.rows()[claim.key]["epochs"] == 1
+    line = study.status(loaded, storage, tmp_path / "elsewhere").splitlines()[0]
+    assert line == "UR3Reach-v0/conther_v1/seed_0: running (w:1, claim 1), 1 of 2 epochs", line
+
+
+def test_a_queue_made_before_beats_carried_epochs_gains_the_column_and_keeps_its_runs(tmp_path: Path) -> None:
+    import sqlite3
+
+    spec = write_study(tmp_path, "old", [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [0, 1]}], 2)
+    loaded = study.Study.load(spec)
+    storage = study.default_storage(loaded, tmp_path / "runs")
+    path = storage.removeprefix("sqlite:///")
+    with sqlite3.connect(path) as connection:  # the tables as 0.4.0's first queue made them: no epochs column
+        connection.executescript(
+            """
+            CREATE TABLE sb3_conther_studies (name VARCHAR(200) PRIMARY KEY, heartbeat FLOAT NOT NULL,
+                grace FLOAT NOT NULL, max_attempts INTEGER NOT NULL);
+            CREATE TABLE sb3_conther_runs (study VARCHAR(200), key VARCHAR(500), rank INTEGER NOT NULL,
+                state VARCHAR(16) NOT NULL, claim INTEGER NOT NULL, attempts INTEGER NOT NULL, owner VARCHAR(200),
+                beat_at FLOAT, value FLOAT, note TEXT, PRIMARY KEY (study, key));
+            INSERT INTO sb3_conther_studies VALUES ('old', 60.0, 300.0, 6);
+            INSERT INTO sb3_conther_runs VALUES ('old', 'UR3Reach-v0/conther_v1/seed_0', 0, 'complete', 1, 1, NULL,
+                1.0, 0.5, NULL);
+            """
+        )
+    # status reads it as it is, adding nothing; opening it adds the column.
+    assert study.status(loaded, storage).splitlines()[:2] == [
+        "UR3Reach-v0/conther_v1/seed_0: complete",
+        "UR3Reach-v0/conther_v1/seed_1: not queued",
+    ]
+    queue = study.open_queue(loaded, storage)
+    assert study.enqueue(loaded, queue) == ["UR3Reach-v0/conther_v1/seed_1"]
+    rows = queue.rows()
+    assert (rows["UR3Reach-v0/conther_v1/seed_0"]["value"], rows["UR3Reach-v0/conther_v1/seed_0"]["epochs"]) == (0.5, None)
+    claim = queue.claim("w:1")
+    assert claim is not None and claim.key == "UR3Reach-v0/conther_v1/seed_1" and queue.beat(claim, 2)
+    assert queue.rows()[claim.key]["epochs"] == 2
+    assert study.open_queue(loaded, storage).rows()[claim.key]["epochs"] == 2  # opened again: nothing added twice

@@ -28,7 +28,7 @@ import os
 import socket
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -60,6 +60,8 @@ RUNS = sa.Table(
     sa.Column("beat_at", sa.Float),
     sa.Column("value", sa.Float),
     sa.Column("note", sa.Text),
+    #: The epochs its holder had finished at its last beat (``status`` shows them on every machine).
+    sa.Column("epochs", sa.Integer),
 )
 DEFAULT_HEARTBEAT, DEFAULT_GRACE_BEATS, DEFAULT_MAX_ATTEMPTS = 60.0, 5, 6
 CONNECT_ARGS: dict[str, dict[str, Any]] = {"sqlite": {"timeout": 60}, "postgresql": {"connect_timeout": 10}}
@@ -117,11 +119,22 @@ class RunQueue:
         for attempt in range(5):  # two processes creating the tables at once: one of them loses and retries
             try:
                 METADATA.create_all(self.engine, checkfirst=True)
+                self._add_new_columns()
                 return
             except (IntegrityError, ProgrammingError, OperationalError):
                 if attempt == 4:
                     raise
                 time.sleep(0.2 * (attempt + 1))
+
+    def _add_new_columns(self) -> None:
+        """Add the columns a queue made by an earlier version lacks (``epochs``); its rows are kept."""
+        for table in (STUDIES, RUNS):
+            present = {column["name"] for column in sa.inspect(self.engine).get_columns(table.name)}
+            for column in table.columns:
+                if column.name not in present:  # nullable, so every existing row takes NULL
+                    kind = column.type.compile(dialect=self.engine.dialect)
+                    with self.engine.begin() as connection:
+                        connection.execute(sa.text(f"ALTER TABLE {table.name} ADD COLUMN {column.name} {kind}"))
 
     def _settings(self, heartbeat: float | None, grace: float | None, max_attempts: int | None) -> tuple[float, float, int]:
         beat = DEFAULT_HEARTBEAT if heartbeat is None else float(heartbeat)
@@ -226,9 +239,9 @@ class RunQueue:
         with self.engine.begin() as connection:
             return connection.execute(sa.update(RUNS).where(self._this_study(), *held).values(**values)).rowcount == 1
 
-    def beat(self, claim: Claim) -> bool:
-        """Record that the holder of ``claim`` is alive; False when the run is no longer its own."""
-        return self._update_held(claim, beat_at=self._now())
+    def beat(self, claim: Claim, epochs: int | None = None) -> bool:
+        """Record that the holder of ``claim`` is alive (and its ``epochs`` done, if given); False if it lost the run."""
+        return self._update_held(claim, beat_at=self._now(), **({} if epochs is None else {"epochs": epochs}))
 
     def complete(self, claim: Claim, value: float) -> bool:
         """Mark the run complete if ``claim`` still holds it; whether it did (only then may its results be written)."""
@@ -280,8 +293,11 @@ class RunQueue:
 
 
 def _rows(engine: sa.Engine, study: str) -> dict[str, dict[str, Any]]:
+    # Only the columns there: peek() reads a queue an earlier version made without adding any.
+    present = {column["name"] for column in sa.inspect(engine).get_columns(RUNS.name)}
+    columns = [column for column in RUNS.columns if column.name in present]
     with engine.connect() as connection:
-        rows = connection.execute(sa.select(RUNS).where(RUNS.c.study == study)).mappings().all()
+        rows = connection.execute(sa.select(*columns).where(RUNS.c.study == study)).mappings().all()
     return {row["key"]: dict(row) for row in rows}
 
 
@@ -294,8 +310,9 @@ class Heartbeat:
     itself, so a beat hanging on an unreachable database does not delay it.
     """
 
-    def __init__(self, queue: RunQueue, claim: Claim) -> None:
-        self.queue, self.claim = queue, claim
+    def __init__(self, queue: RunQueue, claim: Claim, progress: Callable[[], int] | None = None) -> None:
+        """:param progress: The run's epochs done so far, sent with each beat."""
+        self.queue, self.claim, self.progress = queue, claim, progress
         self.last_ok = _clock()
         self._taken: str | None = None
         self._done = threading.Event()
@@ -305,7 +322,11 @@ class Heartbeat:
         # Twice per heartbeat, so that one slow beat does not bring the deadline (grace - heartbeat) near.
         while not self._done.wait(self.queue.heartbeat / 2):
             try:
-                beaten = self.queue.beat(self.claim)
+                epochs = self.progress() if self.progress is not None else None
+            except Exception:  # a run folder caught mid-write: beat without the epochs this time
+                epochs = None
+            try:
+                beaten = self.queue.beat(self.claim, epochs)
             except Exception:  # the database cannot be reached: lost() tells when it has been too long
                 continue
             if not beaten:

@@ -487,7 +487,8 @@ def work(
 
 def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs: Path) -> bool:
     """Train the run ``claim`` holds, beating meanwhile; whether it finished and its results were written."""
-    beats = Heartbeat(queue, claim)
+    folder = study.run_folder(runs, cell)
+    beats = Heartbeat(queue, claim, progress=lambda: epochs_done(folder))
     published: list[bool] = []
 
     def publish(value: float) -> bool:
@@ -521,8 +522,15 @@ def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs
     return False
 
 
+def epochs_done(folder: Path) -> int:
+    """How many epochs the run in ``folder`` has finished (its newest start's ``epochs.csv``; 0 with none)."""
+    found = runner.find_epochs(folder)
+    return len(runner.read_epochs(found).get("epoch", [])) if found is not None else 0
+
+
 def status(study: Study, storage: str, runs: Path | None = None) -> str:
-    """One line per run: its queue state (and who holds it), and for a run with a folder under ``runs``, its epochs done."""
+    """One line per run: its queue state (and who holds it), and for a run not finished, its epochs done (its folder
+    under ``runs`` or its holder's beats say)."""
     rows = RunQueue.peek(storage, study.name)
     lines = []
     complete = 0
@@ -534,10 +542,10 @@ def status(study: Study, storage: str, runs: Path | None = None) -> str:
         if not name.startswith("complete") and committed(study, cell):
             where = "in the results" if cell.group not in study.reused else f"in {study.reused[cell.group]}"
             name = f"complete (its CSV is {where}, {cell.epochs} epochs)"
-        elif runs is not None and not name.startswith("complete"):
-            found = runner.find_epochs(study.run_folder(runs, cell))
-            done = len(runner.read_epochs(found).get("epoch", [])) if found is not None else 0
-            if done:  # checkpointed epochs: a stopped run continues from here
+        elif not name.startswith("complete"):
+            # Its folder here, or its holder's last beat (a run on another machine): a stopped run continues from here.
+            done = max(epochs_done(study.run_folder(runs, cell)) if runs is not None else 0, row.get("epochs") or 0)
+            if done:
                 name += f", {done} of {cell.epochs} epochs"
         complete += name.startswith("complete")
         lines.append(f"{cell.key}: {name}")
