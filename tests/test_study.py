@@ -194,6 +194,7 @@ def test_two_workers_run_the_grid_and_report(tmp_path: Path) -> None:
         compute = json.loads((results / variant / "seed_0.json").read_text())
         assert compute["wall_s"] > 0 and compute["matmul_gflops"] > 0
         assert compute["epochs"] == compute["epochs_timed"] == 2  # trained in one go
+        assert "earlier_starts" not in compute
         assert compute["versions"]["mujoco"] == mujoco.__version__ and compute["versions"]["torch"] == th.__version__
         (config,) = (runs / "grid" / "UR3Reach-v0" / variant / "seed_0").glob("*/*/UR3Reach-v0/config.yml")
         settings = dict(yaml.load(config.read_text(), Loader=yaml.UnsafeLoader))
@@ -389,6 +390,11 @@ def test_ctrl_c_gives_the_run_back_at_once_and_the_same_command_continues_it(tmp
     assert not _processes_mentioning(str(run))  # the training ended with its worker, not a second later
     storage = study.default_storage(study.Study.load(spec), runs)
     assert queue_rows(spec, storage) == {"UR3Reach-v0/conther_v1/seed_6": ("waiting", 0)}  # no attempt spent
+    # Its first start is on record; say it ran under MuJoCo 4.1.0, as an older venv of this checkout would have.
+    (first_start,) = [json.loads(line) for line in (run / "starts.jsonl").read_text().splitlines()]
+    assert first_start == {"from_epoch": 0, "versions": study.library_versions()}
+    first_start["versions"]["mujoco"] = "4.1.0"
+    (run / "starts.jsonl").write_text(json.dumps(first_start) + "\n")
     again = cli(*command[3:], timeout=600)
     assert "1 of 1 runs finished" in again.stdout
     resumed = re.findall(r"sb3_conther: resuming from the end of epoch (\d+)", (run / "train.log").read_text())
@@ -396,6 +402,10 @@ def test_ctrl_c_gives_the_run_back_at_once_and_the_same_command_continues_it(tmp
     rows = list(csv.DictReader(open(tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_6.csv")))
     assert [row["episodes"] for row in rows] == ["2", "4", "6"]
     assert queue_rows(spec, storage) == {"UR3Reach-v0/conther_v1/seed_6": ("complete", 1)}
+    # The JSON holds the last start's versions and names the earlier one, whose epochs it kept.
+    compute = json.loads((tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_6.json").read_text())
+    assert compute["versions"] == study.library_versions() and compute["earlier_starts"] == [first_start]
+    assert f"MuJoCo of the runs: 4.1.0, then {mujoco.__version__} (1)." in reports.compute_table(study.Study.load(spec))
 
 
 def test_committed_results_match_the_published_tables() -> None:

@@ -359,7 +359,8 @@ def library_versions() -> dict[str, str]:
     """
     The installed versions of :data:`RECORDED` (MuJoCo 4.2.0, for one, steps the UR3 differently from 4.1.0).
 
-    A resumed run's JSON holds those of its last start, the one its wall time covers.
+    A resumed run's JSON holds those of its last start, the one its wall time covers, and lists the
+    earlier starts whose epochs it kept and whose versions differ (:func:`earlier_starts`).
     """
     from importlib.metadata import PackageNotFoundError, version
 
@@ -370,6 +371,31 @@ def library_versions() -> dict[str, str]:
             return "not installed"
 
     return {name: installed(name) for name in RECORDED}
+
+
+STARTS = "starts.jsonl"
+
+
+def record_start(folder: Path, from_epoch: int) -> dict[str, str]:
+    """Add a line for this start of the run in ``folder`` (the epoch it continues from, the versions); the versions."""
+    versions = library_versions()
+    folder.mkdir(parents=True, exist_ok=True)
+    with (folder / STARTS).open("a") as file:
+        file.write(json.dumps({"from_epoch": from_epoch, "versions": versions}) + "\n")
+    return versions
+
+
+def earlier_starts(folder: Path) -> list[dict[str, Any]]:
+    """
+    The starts before the last one whose epochs the run kept, where their versions differ from the last's.
+
+    A start from epoch 0 begins the run anew: the starts before it left nothing in its results.
+    """
+    path = folder / STARTS
+    starts = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+    fresh = max((index for index, start in enumerate(starts) if start["from_epoch"] == 0), default=0)
+    kept = starts[fresh:]
+    return [start for start in kept[:-1] if start["versions"] != kept[-1]["versions"]] if kept else []
 
 
 def run_cell(
@@ -403,6 +429,7 @@ def run_cell(
         return value
     latest = latest_checkpoint(folder / "checkpoints", verbose=0)  # the epoch it continues from: epoch_<n>, whole
     resumes_from = int(latest.name.removeprefix("epoch_")) if latest is not None else 0
+    versions = record_start(folder, resumes_from)
     gflops = matmul_gflops()
     start = time.perf_counter()
     message = run.train(folder, should_stop)
@@ -423,7 +450,9 @@ def run_cell(
         # A resumed run's wall time covers the epochs after its checkpoint only: say how many.
         epochs = len(values["epoch"])
         info = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads, "epochs": epochs}
-        info.update(epochs_timed=epochs - resumes_from, versions=library_versions())
+        info.update(epochs_timed=epochs - resumes_from, versions=versions)
+        if earlier_starts(folder):  # its first epochs ran under other versions: say which, and from where
+            info["earlier_starts"] = earlier_starts(folder)
         staged(compute).write_text(json.dumps(info) + "\n")
         files.insert(0, compute)  # the CSV goes in last: it is what says the run is in the results
     if publish is not None and not publish(value):
