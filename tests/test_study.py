@@ -249,40 +249,88 @@ def test_committed_csvs_decide_what_is_queued_and_only_selects_runs(tmp_path: Pa
     assert result.returncode == 2 and "matches none of study kept's 6 runs" in result.stderr
 
 
-class _DiedAfterCompleting(BaseException):
-    """The worker's process ending right after the queue marked its run complete."""
+class _Died(BaseException):
+    """The worker's process ending at a chosen point of publishing its finished run."""
 
 
-def test_a_worker_dead_between_completing_and_writing_leaves_results_the_next_start_moves_in(tmp_path: Path) -> None:
-    spec = write_study(tmp_path, "crash", [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [3]}], 2)
+def test_workers_dead_before_and_after_completing_lose_nothing_and_train_nothing_twice(tmp_path: Path) -> None:
+    groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [3, 4]}]
+    spec = write_study(tmp_path, "crash", groups, 2)
     loaded, runs = study.Study.load(spec), tmp_path / "runs"
     storage = study.default_storage(loaded, runs)
-    queue = study.open_queue(loaded, storage)
-    assert study.enqueue(loaded, queue) == ["UR3Reach-v0/conther_v1/seed_3"]
-    claim = queue.claim("dies:1")
-    assert claim is not None
-
-    def complete_then_die(value: float) -> bool:
-        assert queue.complete(claim, value)
-        raise _DiedAfterCompleting
-
-    with pytest.raises(_DiedAfterCompleting):
-        study.run_cell(loaded, loaded.cells()[0], runs, publish=complete_then_die)
+    queue = study.open_queue(loaded, storage, heartbeat=1, grace=2)  # nothing beats here: stale once reaped
+    after, before = (f"UR3Reach-v0/conther_v1/seed_{seed}" for seed in (3, 4))
+    assert study.enqueue(loaded, queue) == [after, before]
+    cells = {cell.key: cell for cell in loaded.cells()}
     results = tmp_path / "results" / "UR3Reach-v0" / "conther_v1"
-    assert sorted(path.name for path in results.iterdir()) == ["seed_3.csv.pending", "seed_3.json.pending"]
-    assert not study.committed(loaded, loaded.cells()[0])
-    assert queue_rows(spec, storage) == {"UR3Reach-v0/conther_v1/seed_3": ("complete", 1)}
-    assert reports.read_results(results.parent, 2) == ({}, [])  # the report reads no staged file
-    # The next start moves them in and trains nothing: the run folder keeps its one rl_zoo3 start.
+
+    def die_holding(key: str, then_complete: bool) -> None:
+        claim = queue.claim(f"dies:{key[-1]}", [key])
+        assert claim is not None and claim.token == 1
+
+        def publish(value: float) -> bool:
+            if then_complete:
+                assert queue.complete(claim, value) and queue.complete(claim, value)  # a retry matches again
+            raise _Died
+
+        with pytest.raises(_Died):
+            study.run_cell(loaded, cells[key], runs, publish=publish, token=claim.token)
+
+    # Seed 4's worker dies after staging, before completing: its run may still be its own, so nothing moves.
+    die_holding(before, then_complete=False)
+    assert study.recover(loaded, queue) == []
+    assert sorted(path.name for path in results.iterdir()) == ["seed_4.csv.claim-1.pending", "seed_4.json.claim-1.pending"]
+    # Seed 3's worker dies after the queue marked its run complete, before moving its results in.
+    die_holding(after, then_complete=True)
+    assert queue_rows(spec, storage) == {after: ("complete", 1), before: ("running", 1)}
+    assert not study.committed(loaded, cells[after]) and reports.read_results(results.parent, 2) == ({}, [])
+    lines = study.status(loaded, storage).splitlines()
+    assert lines[0] == f"{after}: complete (its CSV is not in the results here: commit it from the checkout that ran it)"
+    # The next start moves seed 3's results in, gives seed 4 to a new worker once it is found stale, which
+    # deletes the dead attempt's files and publishes the finished run with its own claim: nothing is trained again.
+    time.sleep(2.5)
     again = cli("run", str(spec), "--runs", str(runs), "--workers", "1")
-    assert "queued 0 runs" in again.stdout and "1 of 1 runs finished" in again.stdout, again.stdout[-2000:]
-    assert sorted(path.name for path in results.iterdir()) == ["seed_3.csv", "seed_3.json"]
-    folder = runs / "crash" / "UR3Reach-v0" / "conther_v1" / "seed_3"
-    (trained,) = folder.glob("*/*/epochs.csv")
-    assert (results / "seed_3.csv").read_text() == trained.read_text()
-    assert [row["epoch"] for row in csv.DictReader(open(results / "seed_3.csv"))] == ["1", "2"]
-    compute = json.loads((results / "seed_3.json").read_text())
-    assert compute["epochs"] == compute["epochs_timed"] == 2 and compute["wall_s"] > 0
+    assert "queued 0 runs" in again.stdout and "2 of 2 runs finished" in again.stdout, again.stdout[-2000:]
+    assert sorted(path.name for path in results.iterdir()) == ["seed_3.csv", "seed_3.json", "seed_4.csv", "seed_4.json"]
+    assert queue_rows(spec, storage) == {after: ("complete", 1), before: ("complete", 2)}
+    for seed in (3, 4):
+        folder = runs / "crash" / "UR3Reach-v0" / "conther_v1" / f"seed_{seed}"
+        (trained,) = folder.glob("*/*/epochs.csv")  # one rl_zoo3 start each
+        assert (results / f"seed_{seed}.csv").read_text() == trained.read_text()
+        assert [row["epoch"] for row in csv.DictReader(open(results / f"seed_{seed}.csv"))] == ["1", "2"]
+        # The compute of the one training, though seed 4 was published by a worker that trained nothing.
+        compute = json.loads((results / f"seed_{seed}.json").read_text())
+        assert compute == json.loads((folder / study.COMPUTE).read_text())
+        assert compute["epochs"] == compute["epochs_timed"] == 2 and compute["wall_s"] > 1
+        assert len((folder / study.STARTS).read_text().splitlines()) == 1  # keeping a finished run is no start
+
+
+def test_earlier_starts_are_those_whose_epochs_the_run_kept_under_other_versions(tmp_path: Path) -> None:
+    def versions(mujoco: str) -> dict[str, str]:
+        return {**study.library_versions(), "mujoco": mujoco}
+
+    starts = [
+        {"from_epoch": 0, "versions": versions("4.0.1")},  # left nothing: the run began anew after it
+        {"from_epoch": 0, "versions": versions("4.1.0")},  # epochs 1-5
+        {"from_epoch": 5, "versions": versions("4.2.0")},  # died before its first checkpoint: kept none
+        {"from_epoch": 5, "versions": versions("4.2.0")},  # epochs 6-9
+        {"from_epoch": 9, "versions": versions("4.1.0")},  # the last start, to the end
+    ]
+    lines = [json.dumps(start) for start in starts]
+    lines.insert(3, '{"from_epoch": 5, "versi')  # a line cut short by a crash
+    (tmp_path / study.STARTS).write_text("\n".join(lines) + "\n")
+    assert study.earlier_starts(tmp_path) == [starts[1], starts[3]]
+    # The compute table counts the run under each MuJoCo in turn, the return to 4.1.0 included.
+    spec = write_study(tmp_path, "mixed", [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [0]}], 2)
+    info = {"wall_s": 60.0, "matmul_gflops": 50.0, "torch_threads": 1, "epochs": 9, "epochs_timed": 4}
+    info.update(versions=starts[-1]["versions"], earlier_starts=study.earlier_starts(tmp_path))
+    (tmp_path / "results" / "UR3Reach-v0" / "conther_v1").mkdir(parents=True)
+    (tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_0.json").write_text(json.dumps(info))
+    assert "MuJoCo of the runs: 4.1.0, then 4.2.0, then 4.1.0 (1)." in reports.compute_table(study.Study.load(spec))
+    # Every kept start under the last one's versions: nothing to say.
+    same = [{**start, "versions": starts[-1]["versions"]} for start in starts]
+    (tmp_path / study.STARTS).write_text("".join(json.dumps(start) + "\n" for start in same))
+    assert study.earlier_starts(tmp_path) == []
 
 
 def test_a_dead_workers_run_goes_back_to_its_place_in_the_queue(tmp_path: Path) -> None:
@@ -649,8 +697,9 @@ def test_a_queue_made_before_beats_carried_epochs_gains_the_column_and_keeps_its
             """
         )
     # status reads it as it is, adding nothing; opening it adds the column.
+    lost = "its CSV is not in the results here: commit it from the checkout that ran it"
     assert study.status(loaded, storage).splitlines()[:2] == [
-        "UR3Reach-v0/conther_v1/seed_0: complete",
+        f"UR3Reach-v0/conther_v1/seed_0: complete ({lost})",
         "UR3Reach-v0/conther_v1/seed_1: not queued",
     ]
     queue = study.open_queue(loaded, storage)

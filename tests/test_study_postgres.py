@@ -96,8 +96,10 @@ def test_a_killed_workers_run_is_finished_by_the_other_from_its_checkpoint_once(
     first = worker(spec, runs, postgres)
     wait_for(lambda: queue_rows(spec, postgres)["UR3Reach-v0/conther_v1/seed_3"][0] == "running", "the first claim")
     second = worker(spec, runs, postgres)  # nothing waits: it watches the running run
-    # Any epoch folder: only the last two are kept, so a slow poll may see epoch_0002 first.
-    wait_for(lambda: any((run / "checkpoints").glob("epoch_*")) or first.poll() is not None, "a first checkpoint")
+    # Any whole epoch folder: only the last two are kept, so a slow poll may see epoch_0002 first. Not
+    # epoch_0001.tmp, the one being written: killed then, the run has no checkpoint and starts anew.
+    whole = "epoch_[0-9][0-9][0-9][0-9]"
+    wait_for(lambda: any((run / "checkpoints").glob(whole)) or first.poll() is not None, "a first checkpoint")
     training = children(first.pid)
     os.kill(first.pid, signal.SIGKILL)
     assert first.wait() == -signal.SIGKILL, "the first worker ended before it was killed"

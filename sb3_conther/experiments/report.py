@@ -386,7 +386,7 @@ def compute_table(study: Study) -> str:
         # A run resumed under another MuJoCo counts as both, in order ("4.1.0, then 4.2.0").
         starts = [*info.get("earlier_starts", []), info]
         mujocos = [start.get("versions", {}).get("mujoco", "not recorded") for start in starts]
-        mujoco[", then ".join(dict.fromkeys(mujocos))] += 1
+        mujoco[", then ".join(name for name, _ in itertools.groupby(mujocos))] += 1
         key = f"{path.parent.parent.name}/{path.parent.name}/{path.stem}"
         wall = f"{info['wall_s'] / 60:.1f}"
         epochs, timed = info.get("epochs"), info.get("epochs_timed")

@@ -14,9 +14,10 @@ rule that keeps a run from being lost or trained twice is one atomic statement, 
   training before anyone else may have claimed the run.
 - **Reap.** A running row whose last beat is older than the grace period goes back to ``waiting``
   (``failed`` after ``max_attempts`` claims), in its place in the study's order.
-- **Complete.** Only the token holder's update marks a run complete; only after it matches does the
-  worker move the run's results, staged beside them before the update, into place, so they are written
-  once. Staged results of a complete run whose worker died before moving them come in at the next start.
+- **Complete.** Only the token holder's update marks a run complete (and matches again for it, should
+  the reply be lost); only after it matches does the worker move the run's results, staged under its
+  token beside them before the update, into place, so they are written once. Staged results of a
+  complete run whose worker died before moving them come in when a worker next looks for a run.
 
 Times are the database server's clock, so machines whose clocks differ agree on what is stale. The
 heartbeat and grace are stored with the study when it is first opened; opening it with others is refused.
@@ -131,10 +132,22 @@ class RunQueue:
         for table in (STUDIES, RUNS):
             present = {column["name"] for column in sa.inspect(self.engine).get_columns(table.name)}
             for column in table.columns:
-                if column.name not in present:  # nullable, so every existing row takes NULL
-                    kind = column.type.compile(dialect=self.engine.dialect)
+                if column.name in present:
+                    continue
+                kind = column.type.compile(dialect=self.engine.dialect)
+                try:  # nullable, so every existing row takes NULL
                     with self.engine.begin() as connection:
                         connection.execute(sa.text(f"ALTER TABLE {table.name} ADD COLUMN {column.name} {kind}"))
+                except (ProgrammingError, OperationalError) as error:
+                    if column.name in {found["name"] for found in sa.inspect(self.engine).get_columns(table.name)}:
+                        continue  # another process added it first
+                    if "permission" in str(error).lower() or "owner" in str(error).lower():
+                        raise RuntimeError(
+                            f"the queue's table {table.name} was made by an earlier version and lacks column "
+                            f"{column.name}, which this database user may not add: open the study once as the "
+                            f"table's owner, or run ALTER TABLE {table.name} ADD COLUMN {column.name} {kind} as it"
+                        ) from error
+                    raise
 
     def _settings(self, heartbeat: float | None, grace: float | None, max_attempts: int | None) -> tuple[float, float, int]:
         beat = DEFAULT_HEARTBEAT if heartbeat is None else float(heartbeat)
@@ -225,9 +238,9 @@ class RunQueue:
             take = sa.update(RUNS).where(
                 self._this_study(), RUNS.c.key == row.key, RUNS.c.state == "waiting", RUNS.c.claim == row.claim
             )
-            values = dict(
-                state="running", claim=row.claim + 1, attempts=RUNS.c.attempts + 1, owner=owner, beat_at=self._now(), note=None
-            )
+            values = dict(state="running", claim=row.claim + 1, attempts=RUNS.c.attempts + 1, owner=owner, note=None)
+            # No epochs until its first beat: the new holder may start again from epoch 0 on another machine.
+            values.update(beat_at=self._now(), epochs=None)
             with self.engine.begin() as connection:
                 if connection.execute(take.values(**values)).rowcount == 1:
                     return Claim(row.key, row.claim + 1)
@@ -244,8 +257,15 @@ class RunQueue:
         return self._update_held(claim, beat_at=self._now(), **({} if epochs is None else {"epochs": epochs}))
 
     def complete(self, claim: Claim, value: float) -> bool:
-        """Mark the run complete if ``claim`` still holds it; whether it did (only then may its results be written)."""
-        return self._update_held(claim, state="complete", value=value, owner=None)
+        """
+        Mark the run complete if ``claim`` still holds it; whether it did (only then may its results be written).
+
+        True again for the claim that completed it: a retry after the reply to a committed update was lost.
+        """
+        done = (RUNS.c.key == claim.key, RUNS.c.claim == claim.token, RUNS.c.state.in_(("running", "complete")))
+        with self.engine.begin() as connection:
+            update = sa.update(RUNS).where(self._this_study(), *done).values(state="complete", value=value, owner=None)
+            return connection.execute(update).rowcount == 1
 
     def fail(self, claim: Claim, note: str) -> bool:
         """Mark the run failed (not queued again until ``enqueue``) if ``claim`` still holds it."""

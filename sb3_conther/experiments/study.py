@@ -39,7 +39,7 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from fnmatch import fnmatchcase
-from itertools import product
+from itertools import pairwise, product
 from pathlib import Path
 from typing import Any
 
@@ -302,28 +302,59 @@ def select(study: Study, only: Sequence[str] | None) -> list[Cell]:
     return chosen
 
 
-def staged(path: Path) -> Path:
-    """Where a run's result file waits until the queue has marked the run complete (``seed_0.csv.pending``)."""
-    return path.with_name(path.name + ".pending")
+def staged(path: Path, token: int | None = None) -> Path:
+    """
+    Where a run's result file waits until the queue has marked the run complete.
+
+    ``seed_0.csv.claim-3.pending`` for the worker holding claim 3, so that no attempt moves in or deletes
+    another's; ``seed_0.csv.pending`` for a run trained outside a queue.
+    """
+    return path.with_name(f"{path.name}{'' if token is None else f'.claim-{token}'}.pending")
+
+
+def _write_synced(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` and onto the disk: staged files must survive a crash after the run is complete."""
+    with path.open("w") as file:
+        file.write(text)
+        file.flush()
+        os.fsync(file.fileno())
+
+
+def _move_in(written: Path, token: int | None) -> None:
+    """Move the staged JSON, then the CSV (what says the run is in the results), into place."""
+    for path in (written.with_suffix(".json"), written):
+        # Moved in already by recover() in another process on this disk: nothing is lost.
+        with contextlib.suppress(FileNotFoundError):
+            os.replace(staged(path, token), path)
 
 
 def recover(study: Study, queue: RunQueue) -> list[str]:
     """
-    Move into the results the staged files of every run the queue holds complete but the results lack; their keys.
+    Move in the results a dead worker left staged for a run the queue holds complete; clear dead attempts'.
 
-    A worker stages a finished run's CSV and JSON, marks the run complete, then moves them in: one that
-    died between the last two steps left them staged, and they come in here, with nothing trained again.
+    A worker stages a finished run's CSV and JSON under its claim, marks the run complete, then moves
+    them in. One that died between the last two steps left them staged: they come in here, with nothing
+    trained again, on the machine (the checkout) that ran the run. Staged files of an attempt that can
+    no longer complete (its claim was taken or given back, or the results hold the run) are deleted.
+    Returns the keys of the runs moved in.
     """
     rows, moved = queue.rows(), []
     for cell in study.cells():
         written = study.results_csv(cell)
-        if rows.get(cell.key, {}).get("state") != "complete" or not staged(written).is_file() or committed(study, cell):
-            continue
-        compute = written.with_suffix(".json")
-        if staged(compute).is_file():
-            os.replace(staged(compute), compute)
-        os.replace(staged(written), written)  # last: the CSV is what says the run is in the results
-        moved.append(cell.key)
+        row = rows.get(cell.key)
+        prefix = f"{written.name}.claim-"
+        for path in sorted(written.parent.glob(f"{prefix}*.pending")) if row is not None else []:
+            token = path.name.removeprefix(prefix).removesuffix(".pending")
+            if not token.isdigit():
+                continue
+            token, held = int(token), row["claim"] == int(token)
+            if held and row["state"] == "complete" and not committed(study, cell):
+                if runner.complete(runner.read_epochs(path), cell.epochs, study.stop_when_solved):
+                    _move_in(written, token)
+                    moved.append(cell.key)
+            elif committed(study, cell) or row["claim"] > token or (held and row["state"] in ("waiting", "failed")):
+                for stale in (path, staged(written.with_suffix(".json"), token)):
+                    stale.unlink(missing_ok=True)
     return moved
 
 
@@ -360,7 +391,7 @@ def library_versions() -> dict[str, str]:
     The installed versions of :data:`RECORDED` (MuJoCo 4.2.0, for one, steps the UR3 differently from 4.1.0).
 
     A resumed run's JSON holds those of its last start, the one its wall time covers, and lists the
-    earlier starts whose epochs it kept and whose versions differ (:func:`earlier_starts`).
+    earlier starts whose epochs it kept when their versions differ (:func:`earlier_starts`).
     """
     from importlib.metadata import PackageNotFoundError, version
 
@@ -373,7 +404,10 @@ def library_versions() -> dict[str, str]:
     return {name: installed(name) for name in RECORDED}
 
 
+#: One line per start of a run, in its folder: the epoch it continued from and the library versions.
 STARTS = "starts.jsonl"
+#: The compute of a run's training, in its folder, copied into the results beside its CSV.
+COMPUTE = "compute.json"
 
 
 def record_start(folder: Path, from_epoch: int) -> dict[str, str]:
@@ -385,17 +419,31 @@ def record_start(folder: Path, from_epoch: int) -> dict[str, str]:
     return versions
 
 
+def _starts(folder: Path) -> list[dict[str, Any]]:
+    path, starts = folder / STARTS, []
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        try:
+            start = json.loads(line)
+            if isinstance(start.get("from_epoch"), int) and isinstance(start.get("versions"), dict):
+                starts.append(start)
+        except (ValueError, AttributeError):  # a line cut short by a crash, or not a start: skip it
+            continue
+    return starts
+
+
 def earlier_starts(folder: Path) -> list[dict[str, Any]]:
     """
-    The starts before the last one whose epochs the run kept, where their versions differ from the last's.
+    The starts before the last whose epochs the run kept, when any of them ran under other versions than the last.
 
-    A start from epoch 0 begins the run anew: the starts before it left nothing in its results.
+    A start from epoch 0 begins the run anew, so the starts before it left nothing in its results; a
+    start kept epochs when the next one continued from a later epoch (one that died before its first
+    checkpoint kept none). Empty when every kept start had the last one's versions.
     """
-    path = folder / STARTS
-    starts = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
+    starts = _starts(folder)
     fresh = max((index for index, start in enumerate(starts) if start["from_epoch"] == 0), default=0)
-    kept = starts[fresh:]
-    return [start for start in kept[:-1] if start["versions"] != kept[-1]["versions"]] if kept else []
+    run = starts[fresh:]
+    kept = [start for start, after in pairwise(run) if after["from_epoch"] > start["from_epoch"]]
+    return kept if any(start["versions"] != run[-1]["versions"] for start in kept) else []
 
 
 def run_cell(
@@ -407,6 +455,7 @@ def run_cell(
     publish: Callable[[float], bool] | None = None,
     progress: bool = False,
     say: Callable[[str], None] | None = None,
+    token: int | None = None,
 ) -> float:
     """
     Train (or continue, or keep) one run, copy its CSV into the results, return its last-5 success rate.
@@ -417,6 +466,7 @@ def run_cell(
         results (:func:`staged`); True moves it in, False discards it (a worker that no longer holds the run).
     :param progress: Train in the foreground, with rl_zoo3's progress bar.
     :param say: Told what became of the run (trained, kept).
+    :param token: The queue claim it is trained under, in the names of its staged files (:func:`staged`).
     """
     if cell.group in study.reused:
         raise RuntimeError(f"{cell.key} reuses the runs in {study.reused[cell.group]}; train it in the study that holds them")
@@ -429,7 +479,9 @@ def run_cell(
         return value
     latest = latest_checkpoint(folder / "checkpoints", verbose=0)  # the epoch it continues from: epoch_<n>, whole
     resumes_from = int(latest.name.removeprefix("epoch_")) if latest is not None else 0
-    versions = record_start(folder, resumes_from)
+    # A finished run is kept, not started again: its record of starts stays as it is.
+    kept = runner.finished(folder, cell.epochs, study.stop_when_solved)
+    versions = None if kept else record_start(folder, resumes_from)
     gflops = matmul_gflops()
     start = time.perf_counter()
     message = run.train(folder, should_stop)
@@ -441,26 +493,26 @@ def run_cell(
     if found is None or not runner.complete(values, cell.epochs, study.stop_when_solved):
         raise RuntimeError(f"{cell.key}: {len(values.get('epoch', []))} of {cell.epochs} epochs after training; see {folder}")
     value = float(np.mean(values["success_rate"][-5:]))
-    # Staged first, moved in once published: a worker that dies between the two leaves them for recover().
-    written.parent.mkdir(parents=True, exist_ok=True)
     compute = written.with_suffix(".json")
-    files = [written]
-    staged(written).write_text(found.read_text())
-    if "trained" in message or not compute.is_file():  # a kept run keeps the compute of its training
+    if versions is not None or not (folder / COMPUTE).is_file():
         # A resumed run's wall time covers the epochs after its checkpoint only: say how many.
         epochs = len(values["epoch"])
         info = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads, "epochs": epochs}
-        info.update(epochs_timed=epochs - resumes_from, versions=versions)
+        starts = _starts(folder)
+        info.update(epochs_timed=epochs - resumes_from, versions=versions or (starts[-1]["versions"] if starts else {}))
         if earlier_starts(folder):  # its first epochs ran under other versions: say which, and from where
             info["earlier_starts"] = earlier_starts(folder)
-        staged(compute).write_text(json.dumps(info) + "\n")
-        files.insert(0, compute)  # the CSV goes in last: it is what says the run is in the results
+        _write_synced(folder / COMPUTE, json.dumps(info) + "\n")
+    # Staged first, moved in once published: a worker that dies between the two leaves them for recover().
+    written.parent.mkdir(parents=True, exist_ok=True)
+    if versions is not None or not compute.is_file():  # a kept run's results keep the compute of its training
+        _write_synced(staged(compute, token), (folder / COMPUTE).read_text())
+    _write_synced(staged(written, token), found.read_text())
     if publish is not None and not publish(value):
-        for path in files:
-            staged(path).unlink(missing_ok=True)
+        for path in (written, compute):
+            staged(path, token).unlink(missing_ok=True)
         return value
-    for path in files:
-        os.replace(staged(path), path)
+    _move_in(written, token)
     return value
 
 
@@ -479,7 +531,6 @@ def work(
     With nothing to take, a worker waits while others run: one of their runs may go stale and come back.
     """
     queue = open_queue(study, storage, heartbeat, grace)
-    recover(study, queue)
     cells = {cell.key: cell for cell in study.cells()}
     keys = [cell.key for cell in select(study, only)] if only else None
     owner = worker_name()
@@ -488,6 +539,7 @@ def work(
         while True:
             try:
                 queue.reap()
+                recover(study, queue)  # what a worker dead after completing left staged; dead attempts' files go
                 claim = queue.claim(owner, keys)
                 idle = claim is None and queue.count("running", keys=keys) > 0
             except OperationalError as error:  # the database is out of reach: wait for it, holding nothing
@@ -533,7 +585,7 @@ def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs
         return False
 
     try:
-        value = run_cell(study, cell, runs, should_stop=beats.lost, publish=publish)
+        value = run_cell(study, cell, runs, should_stop=beats.lost, publish=publish, token=claim.token)
     except runner.RunStopped as stopped:
         print(f"[{study.name}] {claim.key}: stopped, {stopped}; nothing of it is written to the results", flush=True)
         return False
@@ -571,6 +623,8 @@ def status(study: Study, storage: str, runs: Path | None = None) -> str:
         if not name.startswith("complete") and committed(study, cell):
             where = "in the results" if cell.group not in study.reused else f"in {study.reused[cell.group]}"
             name = f"complete (its CSV is {where}, {cell.epochs} epochs)"
+        elif name == "complete" and not committed(study, cell):  # finished on another machine, or lost there
+            name += " (its CSV is not in the results here: commit it from the checkout that ran it)"
         elif not name.startswith("complete"):
             # Its folder here, or its holder's last beat (a run on another machine): a stopped run continues from here.
             done = max(epochs_done(study.run_folder(runs, cell)) if runs is not None else 0, row.get("epochs") or 0)
@@ -648,7 +702,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     try:
         queue = open_queue(study, storage, args.heartbeat, args.grace)
-    except ValueError as error:
+    except (ValueError, RuntimeError) as error:  # other settings; a queue this user may not bring up to date
         raise SystemExit(str(error)) from None
     for signum in (signal.SIGINT, signal.SIGTERM):  # a worker that is terminated gives its run back, as on Ctrl-C
         signal.signal(signum, _interrupt)
