@@ -18,9 +18,11 @@ import numpy as np
 import pytest
 import torch as th
 import yaml
+from sqlalchemy.exc import OperationalError
 
 from sb3_conther import study
 from sb3_conther.experiments import report as reports
+from sb3_conther.experiments.run_queue import Claim
 from sb3_conther.experiments.runs import find_epochs, read_epochs
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -280,15 +282,32 @@ def test_workers_dead_before_and_after_completing_lose_nothing_and_train_nothing
     die_holding(before, then_complete=False)
     assert study.recover(loaded, queue) == []
     assert sorted(path.name for path in results.iterdir()) == ["seed_4.csv.claim-1.pending", "seed_4.json.claim-1.pending"]
+    # Found stale, it goes back to the queue; its dead attempt can no longer complete, so its files go.
+    time.sleep(2.5)
+    assert queue.reap() == 1 and study.recover(loaded, queue) == []
+    assert not list(results.iterdir())
+    # A new worker takes it and publishes the finished run under its own claim, training nothing; the reply
+    # to its completion is lost once after the update committed, and the retry still finds the run its own.
+    claim = queue.claim("w:2", [before])
+    assert claim is not None and claim.token == 2
+    real_complete = queue.complete
+
+    def complete_reply_lost(held: Claim, value: float) -> bool:
+        assert real_complete(held, value)
+        queue.complete = real_complete  # type: ignore[method-assign]
+        raise OperationalError("UPDATE sb3_conther_runs", {}, ConnectionError("server closed the connection"))
+
+    queue.complete = complete_reply_lost  # type: ignore[method-assign]
+    assert study._train_claimed(loaded, queue, claim, cells[before], runs)
+    assert sorted(path.name for path in results.iterdir()) == ["seed_4.csv", "seed_4.json"]
     # Seed 3's worker dies after the queue marked its run complete, before moving its results in.
     die_holding(after, then_complete=True)
-    assert queue_rows(spec, storage) == {after: ("complete", 1), before: ("running", 1)}
-    assert not study.committed(loaded, cells[after]) and reports.read_results(results.parent, 2) == ({}, [])
+    assert queue_rows(spec, storage) == {after: ("complete", 1), before: ("complete", 2)}
+    assert not study.committed(loaded, cells[after])
+    assert reports.read_results(results.parent, 2)[0].get("conther_v1", {}).keys() == {4}  # no staged file is read
     lines = study.status(loaded, storage).splitlines()
-    assert lines[0] == f"{after}: complete (its CSV is not in the results here: commit it from the checkout that ran it)"
-    # The next start moves seed 3's results in, gives seed 4 to a new worker once it is found stale, which
-    # deletes the dead attempt's files and publishes the finished run with its own claim: nothing is trained again.
-    time.sleep(2.5)
+    assert lines[0] == f"{after}: complete (its CSV is not in the results here: see the checkout that ran it)"
+    # The next start moves seed 3's results in: nothing is trained again.
     again = cli("run", str(spec), "--runs", str(runs), "--workers", "1")
     assert "queued 0 runs" in again.stdout and "2 of 2 runs finished" in again.stdout, again.stdout[-2000:]
     assert sorted(path.name for path in results.iterdir()) == ["seed_3.csv", "seed_3.json", "seed_4.csv", "seed_4.json"]
@@ -697,7 +716,7 @@ def test_a_queue_made_before_beats_carried_epochs_gains_the_column_and_keeps_its
             """
         )
     # status reads it as it is, adding nothing; opening it adds the column.
-    lost = "its CSV is not in the results here: commit it from the checkout that ran it"
+    lost = "its CSV is not in the results here: see the checkout that ran it"
     assert study.status(loaded, storage).splitlines()[:2] == [
         f"UR3Reach-v0/conther_v1/seed_0: complete ({lost})",
         "UR3Reach-v0/conther_v1/seed_1: not queued",

@@ -350,7 +350,8 @@ class Heartbeat:
             except Exception:  # the database cannot be reached: lost() tells when it has been too long
                 continue
             if not beaten:
-                self._taken = "its claim was taken (reaped after a gap in its beats)"
+                if not self._done.is_set():  # stopped: the run may have been completed meanwhile, not taken
+                    self._taken = "its claim was taken (reaped after a gap in its beats)"
                 return
             self.last_ok = _clock()
 

@@ -313,11 +313,32 @@ def staged(path: Path, token: int | None = None) -> Path:
 
 
 def _write_synced(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` and onto the disk: staged files must survive a crash after the run is complete."""
-    with path.open("w") as file:
+    """
+    Write ``text`` to ``path`` whole or not at all, and onto the disk with its folder's entry.
+
+    Staged files must survive a crash after the run is complete, and a reader never sees half a file.
+    """
+    part = path.with_name(path.name + ".part")
+    with part.open("w") as file:
         file.write(text)
         file.flush()
         os.fsync(file.fileno())
+    os.replace(part, path)
+    _sync_folder(path.parent)
+
+
+def _sync_folder(folder: Path) -> None:
+    """Put ``folder``'s entries (a file made or moved in) onto the disk; where folders cannot be opened, nothing."""
+    try:
+        handle = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(handle)
+    except OSError:
+        pass
+    finally:
+        os.close(handle)
 
 
 def _move_in(written: Path, token: int | None) -> None:
@@ -326,6 +347,7 @@ def _move_in(written: Path, token: int | None) -> None:
         # Moved in already by recover() in another process on this disk: nothing is lost.
         with contextlib.suppress(FileNotFoundError):
             os.replace(staged(path, token), path)
+    _sync_folder(written.parent)
 
 
 def recover(study: Study, queue: RunQueue) -> list[str]:
@@ -348,13 +370,16 @@ def recover(study: Study, queue: RunQueue) -> list[str]:
             if not token.isdigit():
                 continue
             token, held = int(token), row["claim"] == int(token)
-            if held and row["state"] == "complete" and not committed(study, cell):
-                if runner.complete(runner.read_epochs(path), cell.epochs, study.stop_when_solved):
-                    _move_in(written, token)
-                    moved.append(cell.key)
-            elif committed(study, cell) or row["claim"] > token or (held and row["state"] in ("waiting", "failed")):
-                for stale in (path, staged(written.with_suffix(".json"), token)):
-                    stale.unlink(missing_ok=True)
+            try:  # another process on this disk may move or delete the same files meanwhile: then skip them
+                if held and row["state"] == "complete" and not committed(study, cell):
+                    if runner.complete(runner.read_epochs(path), cell.epochs, study.stop_when_solved):
+                        _move_in(written, token)
+                        moved.append(cell.key)
+                elif committed(study, cell) or row["claim"] > token or (held and row["state"] in ("waiting", "failed")):
+                    for stale in (path, staged(written.with_suffix(".json"), token)):
+                        stale.unlink(missing_ok=True)
+            except FileNotFoundError:
+                continue
     return moved
 
 
@@ -440,6 +465,8 @@ def earlier_starts(folder: Path) -> list[dict[str, Any]]:
     checkpoint kept none). Empty when every kept start had the last one's versions.
     """
     starts = _starts(folder)
+    if starts and starts[0]["from_epoch"] > 0:  # begun by a version that recorded no starts
+        starts.insert(0, {"from_epoch": 0, "versions": {}})
     fresh = max((index for index, start in enumerate(starts) if start["from_epoch"] == 0), default=0)
     run = starts[fresh:]
     kept = [start for start, after in pairwise(run) if after["from_epoch"] > start["from_epoch"]]
@@ -463,7 +490,8 @@ def run_cell(
     :param runs: The folder of the study's run folders (``--runs``).
     :param should_stop: Polled while the run trains; a reason stops the training (``runs.RunStopped``).
     :param publish: Called with the success rate once the run has finished and its CSV is staged beside the
-        results (:func:`staged`); True moves it in, False discards it (a worker that no longer holds the run).
+        results (:func:`staged`); True moves it in, False leaves it to :func:`recover` (a worker that may no
+        longer hold the run).
     :param progress: Train in the foreground, with rl_zoo3's progress bar.
     :param say: Told what became of the run (trained, kept).
     :param token: The queue claim it is trained under, in the names of its staged files (:func:`staged`).
@@ -502,15 +530,20 @@ def run_cell(
         info.update(epochs_timed=epochs - resumes_from, versions=versions or (starts[-1]["versions"] if starts else {}))
         if earlier_starts(folder):  # its first epochs ran under other versions: say which, and from where
             info["earlier_starts"] = earlier_starts(folder)
-        _write_synced(folder / COMPUTE, json.dumps(info) + "\n")
+        info_text = json.dumps(info) + "\n"
+        if versions is not None:  # the compute of a training; a kept run of an older version has none to keep
+            _write_synced(folder / COMPUTE, info_text)
+    else:
+        info_text = (folder / COMPUTE).read_text()
     # Staged first, moved in once published: a worker that dies between the two leaves them for recover().
     written.parent.mkdir(parents=True, exist_ok=True)
-    if versions is not None or not compute.is_file():  # a kept run's results keep the compute of its training
-        _write_synced(staged(compute, token), (folder / COMPUTE).read_text())
+    # The CSV first: recover() looks for staged CSVs, and deletes a dead attempt's JSON with its CSV.
     _write_synced(staged(written, token), found.read_text())
+    if versions is not None or not compute.is_file():  # a kept run's results keep the compute of its training
+        _write_synced(staged(compute, token), info_text)
     if publish is not None and not publish(value):
-        for path in (written, compute):
-            staged(path, token).unlink(missing_ok=True)
+        # Left staged: the completion may have committed with its reply lost. recover() moves them in if
+        # the run is complete under this claim, and deletes them once the claim is another's.
         return value
     _move_in(written, token)
     return value
@@ -574,13 +607,15 @@ def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs
 
     def publish(value: float) -> bool:
         # Complete only while the claim is this worker's: then, and only then, its results are written.
-        # A database out of reach is tried again until the claim would be lost.
+        # A database out of reach is tried again until the claim would be lost (the deadline still runs
+        # with the beats stopped; a beat after the completion would find the run no longer running).
+        beats.stop()
         while beats.lost() is None:
             try:
                 published.append(queue.complete(claim, value))
                 return published[-1]
             except OperationalError:
-                time.sleep(queue.heartbeat)
+                time.sleep(queue.heartbeat / 2)  # as often as the beats would be sent
         published.append(False)
         return False
 
@@ -599,7 +634,11 @@ def _train_claimed(study: Study, queue: RunQueue, claim: Claim, cell: Cell, runs
     if published and published[-1]:
         print(f"[{study.name}] {claim.key}: finished, last-5 success rate {value:.3f}", flush=True)
         return True
-    print(f"[{study.name}] {claim.key}: trained, but the run was no longer this worker's: results not written", flush=True)
+    print(
+        f"[{study.name}] {claim.key}: trained, but the run was no longer this worker's, or the queue could not be told: "
+        "its results stay staged until the queue shows whose they are",
+        flush=True,
+    )
     return False
 
 
@@ -624,7 +663,7 @@ def status(study: Study, storage: str, runs: Path | None = None) -> str:
             where = "in the results" if cell.group not in study.reused else f"in {study.reused[cell.group]}"
             name = f"complete (its CSV is {where}, {cell.epochs} epochs)"
         elif name == "complete" and not committed(study, cell):  # finished on another machine, or lost there
-            name += " (its CSV is not in the results here: commit it from the checkout that ran it)"
+            name += " (its CSV is not in the results here: see the checkout that ran it)"
         elif not name.startswith("complete"):
             # Its folder here, or its holder's last beat (a run on another machine): a stopped run continues from here.
             done = max(epochs_done(study.run_folder(runs, cell)) if runs is not None else 0, row.get("epochs") or 0)
