@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -239,3 +240,48 @@ def test_a_worker_cut_off_from_the_database_stops_training_and_writes_nothing(tm
     published = (tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_4.csv").read_text()
     assert published == (second / "epochs.csv").read_text()
     assert [int(row["epoch"]) for row in csv.DictReader(published.splitlines())] == list(range(1, 41))
+
+
+OLD_TABLES = """
+CREATE TABLE sb3_conther_studies (name VARCHAR(200) PRIMARY KEY, heartbeat FLOAT NOT NULL, grace FLOAT NOT NULL,
+    max_attempts INTEGER NOT NULL);
+CREATE TABLE sb3_conther_runs (study VARCHAR(200), key VARCHAR(500), rank INTEGER NOT NULL, state VARCHAR(16) NOT NULL,
+    claim INTEGER NOT NULL, attempts INTEGER NOT NULL, owner VARCHAR(200), beat_at FLOAT, value FLOAT, note TEXT,
+    PRIMARY KEY (study, key));
+INSERT INTO sb3_conther_studies VALUES ('pg_old', 60.0, 300.0, 6);
+INSERT INTO sb3_conther_runs VALUES ('pg_old', 'UR3Reach-v0/conther_v1/seed_0', 0, 'waiting', 0, 0, NULL, NULL, NULL, NULL);
+GRANT SELECT, INSERT, UPDATE ON sb3_conther_studies, sb3_conther_runs TO worker;
+"""
+
+
+def test_a_queue_of_an_earlier_version_is_brought_up_to_date_by_its_owner_at_once(tmp_path: Path, postgres: str) -> None:
+    import sqlalchemy as sa
+
+    from sb3_conther.experiments.run_queue import RunQueue
+
+    server = sa.create_engine(postgres, isolation_level="AUTOCOMMIT")
+    with server.connect() as connection:  # a database of its own: the other tests' tables stay as they are
+        connection.execute(sa.text("DROP DATABASE IF EXISTS old_queue"))
+        connection.execute(sa.text("CREATE DATABASE old_queue"))
+        if not connection.execute(sa.text("SELECT 1 FROM pg_roles WHERE rolname = 'worker'")).first():
+            connection.execute(sa.text("CREATE ROLE worker LOGIN"))
+    server.dispose()
+    owner_url = postgres.rsplit("/", 1)[0] + "/old_queue"
+    worker_url = owner_url.replace("postgres@", "worker@", 1)
+    owner = sa.create_engine(owner_url)
+    with owner.begin() as connection:  # the tables as 0.4.0's first queue made them, the worker no owner of them
+        for statement in OLD_TABLES.split(";"):
+            if statement.strip():
+                connection.execute(sa.text(statement))
+    owner.dispose()
+    # A worker that may not add the column is refused, saying what to do; nothing of the queue changes.
+    with pytest.raises(RuntimeError, match=r"lacks column epochs.*ALTER TABLE sb3_conther_runs ADD COLUMN epochs INTEGER"):
+        RunQueue(worker_url, "pg_old")
+    assert RunQueue.peek(worker_url, "pg_old")["UR3Reach-v0/conther_v1/seed_0"]["state"] == "waiting"
+    # Opened by the owner, several at once, the column is added once and the run is kept.
+    with ThreadPoolExecutor(4) as pool:  # each open's error, if any, comes back with its result
+        assert all(queue.heartbeat == 60.0 for queue in pool.map(lambda _: RunQueue(owner_url, "pg_old"), range(4)))
+    queue = RunQueue(worker_url, "pg_old")
+    claim = queue.claim("w:1")
+    assert claim is not None and queue.beat(claim, 3)
+    assert queue.rows()["UR3Reach-v0/conther_v1/seed_0"]["epochs"] == 3
