@@ -365,17 +365,20 @@ def recover(study: Study, queue: RunQueue) -> list[str]:
         written = study.results_csv(cell)
         row = rows.get(cell.key)
         prefix = f"{written.name}.claim-"
-        for path in sorted(written.parent.glob(f"{prefix}*.pending")) if row is not None else []:
+        found = sorted(written.parent.glob(f"{prefix}*.pending")) if row is not None else []
+        done = bool(found) and committed(study, cell)
+        for path in found:
             token = path.name.removeprefix(prefix).removesuffix(".pending")
             if not token.isdigit():
                 continue
             token, held = int(token), row["claim"] == int(token)
             try:  # another process on this disk may move or delete the same files meanwhile: then skip them
-                if held and row["state"] == "complete" and not committed(study, cell):
+                if held and row["state"] == "complete" and not done:
                     if runner.complete(runner.read_epochs(path), cell.epochs, study.stop_when_solved):
                         _move_in(written, token)
                         moved.append(cell.key)
-                elif committed(study, cell) or row["claim"] > token or (held and row["state"] in ("waiting", "failed")):
+                        done = True  # any other attempt's files are stale now
+                elif done or row["claim"] > token or (held and row["state"] in ("waiting", "failed")):
                     for stale in (path, staged(written.with_suffix(".json"), token)):
                         stale.unlink(missing_ok=True)
             except FileNotFoundError:
@@ -528,8 +531,9 @@ def run_cell(
         info = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads, "epochs": epochs}
         starts = _starts(folder)
         info.update(epochs_timed=epochs - resumes_from, versions=versions or (starts[-1]["versions"] if starts else {}))
-        if earlier_starts(folder):  # its first epochs ran under other versions: say which, and from where
-            info["earlier_starts"] = earlier_starts(folder)
+        earlier = earlier_starts(folder)
+        if earlier:  # its first epochs ran under other versions: say which, and from where
+            info["earlier_starts"] = earlier
         info_text = json.dumps(info) + "\n"
         if versions is not None:  # the compute of a training; a kept run of an older version has none to keep
             _write_synced(folder / COMPUTE, info_text)
