@@ -10,6 +10,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -322,6 +323,73 @@ def test_workers_dead_before_and_after_completing_lose_nothing_and_train_nothing
         assert compute == json.loads((folder / study.COMPUTE).read_text())
         assert compute["epochs"] == compute["epochs_timed"] == 2 and compute["wall_s"] > 1
         assert len((folder / study.STARTS).read_text().splitlines()) == 1  # keeping a finished run is no start
+
+
+def test_recover_clears_only_dead_attempts_files_and_two_recovers_at_once_move_each_run_in_once(tmp_path: Path) -> None:
+    groups = [{"task": "UR3Reach-v0", "variants": ["td3_her"], "seeds": list(range(40))}]
+    loaded = study.Study.load(write_study(tmp_path, "stale", groups, 2))
+    storage = f"sqlite:///{tmp_path / 'q.db'}"
+    queue = study.open_queue(loaded, storage, heartbeat=1, grace=600)
+    cells = {cell.key: cell for cell in loaded.cells()}
+    keys = list(cells)
+    assert study.enqueue(loaded, queue) == keys
+    results = tmp_path / "results" / "UR3Reach-v0" / "td3_her"
+
+    def stage(key: str, token: int, success: float) -> None:
+        written = loaded.results_csv(cells[key])
+        write_run(study.staged(written, token), success)
+        study.staged(written.with_suffix(".json"), token).write_text(json.dumps({"claim": token}))
+
+    def pending() -> list[str]:
+        return sorted(path.name for path in results.glob("*.pending"))
+
+    # Seed 0: claim 1 staged, then its worker gave the run back and claim 2 took it and staged too.
+    first = queue.claim("w:1", [keys[0]])
+    assert first is not None and first.token == 1
+    stage(keys[0], 1, 0.1)
+    assert queue.release(first)
+    second = queue.claim("w:2", [keys[0]])
+    assert second is not None and second.token == 2
+    stage(keys[0], 2, 0.2)
+    # Seed 1: the results already hold it (pulled from the checkout that ran it); a completed attempt here
+    # left staged files with other numbers.
+    write_run(results / "seed_1.csv", 0.5)
+    held = queue.claim("w:3", [keys[1]])
+    assert held is not None and queue.complete(held, 0.9)
+    stage(keys[1], held.token, 0.9)
+    # The later claim's attempt still runs: only the earlier claim's files go; the results' seed 1 stays.
+    assert study.recover(loaded, queue) == []
+    assert pending() == ["seed_0.csv.claim-2.pending", "seed_0.json.claim-2.pending"]
+    assert [row["success_rate"] for row in csv.DictReader(open(results / "seed_1.csv"))] == ["0.5", "0.5"]
+    assert not (results / "seed_1.json").exists()
+    # Every other seed completes under claim 1, and seed 0 under claim 2; all their workers died before moving
+    # their results in. Two recovers at once, each with its own connection, move each run in exactly once.
+    assert queue.complete(second, 0.2)
+    for seed, key in enumerate(keys[2:], start=2):
+        claim = queue.claim(f"w:{seed}", [key])
+        assert claim is not None and queue.complete(claim, seed / 100)
+        stage(key, claim.token, seed / 100)
+    start = threading.Barrier(2)
+    moved: list[list[str]] = [[], []]
+
+    def recover_at_once(index: int) -> None:
+        own = study.open_queue(loaded, storage)
+        start.wait()
+        moved[index] = study.recover(loaded, own)
+
+    threads = [threading.Thread(target=recover_at_once, args=(index,)) for index in (0, 1)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not set(moved[0]) & set(moved[1]) and sorted(moved[0] + moved[1]) == sorted([keys[0], *keys[2:]])
+    assert pending() == [] and not list(results.glob("*.part"))
+    for seed in range(40):
+        success = {0: "0.2", 1: "0.5"}.get(seed, str(seed / 100))
+        assert {row["success_rate"] for row in csv.DictReader(open(results / f"seed_{seed}.csv"))} == {success}
+        if seed != 1:
+            assert json.loads((results / f"seed_{seed}.json").read_text()) == {"claim": 2 if seed == 0 else 1}
+    assert study.recover(loaded, queue) == []
 
 
 def test_earlier_starts_are_those_whose_epochs_the_run_kept_under_other_versions(tmp_path: Path) -> None:

@@ -341,13 +341,20 @@ def _sync_folder(folder: Path) -> None:
         os.close(handle)
 
 
-def _move_in(written: Path, token: int | None) -> None:
-    """Move the staged JSON, then the CSV (what says the run is in the results), into place."""
+def _move_in(written: Path, token: int | None) -> bool:
+    """
+    Move the staged JSON, then the CSV (what says the run is in the results), into place.
+
+    Whether this call moved the CSV: another process on this disk (a :func:`recover`) may have moved
+    them first, and then nothing is lost.
+    """
+    moved = False
     for path in (written.with_suffix(".json"), written):
-        # Moved in already by recover() in another process on this disk: nothing is lost.
         with contextlib.suppress(FileNotFoundError):
             os.replace(staged(path, token), path)
+            moved = path == written
     _sync_folder(written.parent)
+    return moved
 
 
 def recover(study: Study, queue: RunQueue) -> list[str]:
@@ -358,7 +365,7 @@ def recover(study: Study, queue: RunQueue) -> list[str]:
     them in. One that died between the last two steps left them staged: they come in here, with nothing
     trained again, on the machine (the checkout) that ran the run. Staged files of an attempt that can
     no longer complete (its claim was taken or given back, or the results hold the run) are deleted.
-    Returns the keys of the runs moved in.
+    Returns the keys of the runs this call moved in.
     """
     rows, moved = queue.rows(), []
     for cell in study.cells():
@@ -375,8 +382,8 @@ def recover(study: Study, queue: RunQueue) -> list[str]:
             try:  # another process on this disk may move or delete the same files meanwhile: then skip them
                 if held and row["state"] == "complete" and not done:
                     if runner.complete(runner.read_epochs(path), cell.epochs, study.stop_when_solved):
-                        _move_in(written, token)
-                        moved.append(cell.key)
+                        if _move_in(written, token):  # not if another recover() moved them first
+                            moved.append(cell.key)
                         done = True  # any other attempt's files are stale now
                 elif done or row["claim"] > token or (held and row["state"] in ("waiting", "failed")):
                     for stale in (path, staged(written.with_suffix(".json"), token)):
