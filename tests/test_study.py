@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
 import json
 import os
@@ -370,18 +371,14 @@ def test_recover_clears_only_dead_attempts_files_and_two_recovers_at_once_move_e
         assert claim is not None and queue.complete(claim, seed / 100)
         stage(key, claim.token, seed / 100)
     start = threading.Barrier(2)
-    moved: list[list[str]] = [[], []]
 
-    def recover_at_once(index: int) -> None:
+    def recover_at_once() -> list[str]:
         own = study.open_queue(loaded, storage)
         start.wait()
-        moved[index] = study.recover(loaded, own)
+        return study.recover(loaded, own)
 
-    threads = [threading.Thread(target=recover_at_once, args=(index,)) for index in (0, 1)]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:  # .result() raises what a recover raised
+        moved = [future.result() for future in [pool.submit(recover_at_once) for _ in range(2)]]
     assert not set(moved[0]) & set(moved[1]) and sorted(moved[0] + moved[1]) == sorted([keys[0], *keys[2:]])
     assert pending() == [] and not list(results.glob("*.part"))
     for seed in range(40):
