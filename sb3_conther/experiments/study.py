@@ -348,13 +348,16 @@ def _move_in(written: Path, token: int | None) -> bool:
     Whether this call moved the CSV: another process on this disk (a :func:`recover`) may have moved
     them first, and then nothing is lost.
     """
-    moved = False
-    for path in (written.with_suffix(".json"), written):
-        with contextlib.suppress(FileNotFoundError):
-            os.replace(staged(path, token), path)
-            moved = path == written
-    _sync_folder(written.parent)
-    return moved
+    json_path = written.with_suffix(".json")
+    with contextlib.suppress(FileNotFoundError):
+        os.replace(staged(json_path, token), json_path)
+    try:
+        os.replace(staged(written, token), written)
+    except FileNotFoundError:
+        return False
+    finally:
+        _sync_folder(written.parent)
+    return True
 
 
 def recover(study: Study, queue: RunQueue) -> list[str]:
