@@ -90,6 +90,37 @@ def test_corrupt_checkpoint_falls_back_to_the_epoch_before(tmp_path: Path, refer
     assert_same_epochs(epochs_csv(tmp_path), reference)
 
 
+#: Imported by every Python process started with its folder on PYTHONPATH: rl_zoo3's save of the trained model
+#: kills its process, as a kill between a run's last epoch and its model's save would.
+KILLED_AT_SAVE = """
+import os, signal
+import rl_zoo3.exp_manager
+rl_zoo3.exp_manager.ExperimentManager.save_trained_model = lambda self, model: os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_killed_after_its_last_epoch_before_its_model_is_saved_it_resumes_from_that_epoch(
+    tmp_path: Path, reference: list[dict[str, str]]
+) -> None:
+    (tmp_path / "inject").mkdir()
+    (tmp_path / "inject" / "sitecustomize.py").write_text(KILLED_AT_SAVE)
+    inject = {**ENV, "PYTHONPATH": os.pathsep.join(filter(None, [str(tmp_path / "inject"), ENV.get("PYTHONPATH")]))}
+    out = tmp_path / "out"
+    killed = subprocess.run([*COMPARE, "--out", str(out)], capture_output=True, text=True, env=inject, timeout=600)
+    assert killed.returncode != 0 and "failed (exit -9)" in killed.stdout + killed.stderr, killed.stderr[-2000:]
+    folder = out / "UR3Reach-v0" / "conther_v1" / "seed_3"
+    assert not list(folder.rglob("*.zip"))
+    assert [path.name for path in sorted((folder / "checkpoints").iterdir())][-1] == "epoch_0004"  # kept for it
+    result = run(out)
+    log = (folder / "train.log").read_text()
+    assert "resuming from the end of epoch 4" in log, log[-2000:]
+    assert "env steps left" not in log  # nothing left to train: no warning that no epoch will be written
+    assert "done before" not in result.stdout
+    assert_same_epochs(epochs_csv(out), reference)
+    assert [path.name for path in folder.glob("conther/UR3Reach-v0_*/UR3Reach-v0.zip")] == ["UR3Reach-v0.zip"]
+    assert not (folder / "checkpoints").exists()  # gone once the model is saved
+
+
 def test_stops_when_solved(tmp_path: Path) -> None:
     """Final-step success 1.0 for N epochs in a row ends training early; the comparison counts the run as finished."""
     import gymnasium as gym

@@ -119,6 +119,7 @@ def test_a_resumed_runs_wall_time_is_scaled_to_the_whole_run_and_marked(tmp_path
     folder = tmp_path / "results" / "UR3Reach-v0" / "conther_v1"
     folder.mkdir(parents=True)
     runs = {"seed_0": (1500.0, 25, 25), "seed_1": (1200.0, 25, 20), "seed_2": (3000.0, None, None)}  # seed_2: 0.3.0's files
+    runs["seed_3"] = (6.0, 25, 0)  # its worker died after its last epoch: the next one only saved or kept it
     for seed, (wall, epochs, timed) in runs.items():
         info = {"wall_s": wall, "matmul_gflops": 35.0, "torch_threads": 1}
         if epochs is not None:
@@ -128,11 +129,12 @@ def test_a_resumed_runs_wall_time_is_scaled_to_the_whole_run_and_marked(tmp_path
     assert "| UR3Reach-v0/conther_v1/seed_0 | 25.0 | 35 |" in lines
     assert "| UR3Reach-v0/conther_v1/seed_1 | 25.0 (from 20 of 25 epochs, resumed) | 35 |" in lines  # 20 min x 25/20
     assert "| UR3Reach-v0/conther_v1/seed_2 | 50.0 | 35 |" in lines
+    assert "| UR3Reach-v0/conther_v1/seed_3 | not timed (its 25 epochs ended under an earlier start) | 35 |" in lines
     assert not any("MuJoCo" in line for line in lines)  # none recorded: nothing said
     # Runs of 0.4.0 on record their library versions; the table then counts the MuJoCo releases.
     info = json.loads((folder / "seed_0.json").read_text())
     (folder / "seed_0.json").write_text(json.dumps({**info, "versions": {"mujoco": "4.2.0"}}))
-    assert reports.compute_table(loaded).splitlines()[-1] == "MuJoCo of the runs: 4.2.0 (1), not recorded (2)."
+    assert reports.compute_table(loaded).splitlines()[-1] == "MuJoCo of the runs: 4.2.0 (1), not recorded (3)."
 
 
 def test_the_newest_start_of_a_resumed_run_is_found_by_its_number(tmp_path: Path) -> None:
@@ -452,6 +454,13 @@ def _processes_mentioning(text: str) -> list[int]:
     return found
 
 
+def _signal_pending(pid: int, signum: int) -> bool:
+    """Whether ``signum`` waits to be delivered to process ``pid`` (a stopped process gets it once continued)."""
+    lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    masks = [line.split()[1] for line in lines if line.startswith(("SigPnd:", "ShdPnd:"))]
+    return any(int(mask, 16) >> (signum - 1) & 1 for mask in masks)
+
+
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="finds the training process through /proc")
 def test_a_dead_workers_run_is_resumed_by_another_once(tmp_path: Path) -> None:
     groups = [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [5]}]
@@ -484,13 +493,14 @@ def test_a_dead_workers_run_is_resumed_by_another_once(tmp_path: Path) -> None:
     log = (run / "train.log").read_text()
     # Once, from the last checkpoint the dead run left (epoch 1, or later if it ran on before it noticed).
     resumed = re.findall(r"sb3_conther: resuming from the end of epoch (\d+)", log)
-    # (On a quiet machine the tiny run may finish its 3 epochs before it notices: then nothing resumes.)
-    assert len(resumed) <= 1 and set(resumed) <= {"1", "2"}, log[-3000:]
+    # (The tiny run may finish its 3 epochs in the second it takes to notice: then it resumes from its last
+    # epoch only to save its model, or, saved already, is kept and nothing resumes.)
+    assert len(resumed) <= 1 and set(resumed) <= {"1", "2", "3"}, log[-3000:]
     rows = list(csv.DictReader(open(tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_5.csv")))
     assert [row["epoch"] for row in rows] == ["1", "2", "3"]
-    # Its wall time is the second worker's, over the epochs after the checkpoint, and says so.
+    # Its wall time is the second worker's, over the epochs after the checkpoint (none for a kept run), and says so.
     compute = json.loads((tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_5.json").read_text())
-    assert compute["epochs"] == 3 and compute["epochs_timed"] == 3 - (int(resumed[0]) if resumed else 0)
+    assert compute["epochs"] == 3 and compute["epochs_timed"] == (3 - int(resumed[0]) if resumed else 0)
     assert [row["episodes"] for row in rows] == ["2", "4", "6"]
     # Claimed twice (the dead worker, then the second), complete once: nothing lost, nothing twice.
     assert queue_rows(spec, storage) == {"UR3Reach-v0/conther_v1/seed_5": ("complete", 2)}
@@ -507,14 +517,24 @@ def test_ctrl_c_gives_the_run_back_at_once_and_the_same_command_continues_it(tmp
     pipes = dict(stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     first = subprocess.Popen(command, env=ENV, start_new_session=True, **pipes)
     run = runs / "stop" / "UR3Reach-v0" / "conther_v1" / "seed_6"
-    deadline = time.monotonic() + 600
+    deadline, training = time.monotonic() + 600, []
     while not (run / "checkpoints" / "epoch_0001").is_dir():
         assert first.poll() is None, first.communicate()
         assert time.monotonic() < deadline, "no checkpoint within 10 minutes"
-        time.sleep(0.05)
+        training = training or _processes_mentioning(str(run))
+        time.sleep(0.01)
+    # The training is frozen at its first checkpoint until its worker has stopped it: a tiny epoch takes less
+    # time than the stop takes to reach it, and on a fast machine the run would end before it was stopped.
+    (pid,) = training or _processes_mentioning(str(run))
+    os.kill(pid, signal.SIGSTOP)
     # SIGTERM to the command alone (Ctrl-C in a terminal reaches its worker and training as well): the
     # command stops its worker, and the worker its training, before it gives the run back.
     os.kill(first.pid, signal.SIGTERM)
+    deadline = time.monotonic() + 4  # the worker kills its training 5 s after its SIGTERM
+    while not _signal_pending(pid, signal.SIGTERM):
+        assert time.monotonic() < deadline, "the worker sent its training no SIGTERM"
+        time.sleep(0.01)
+    os.kill(pid, signal.SIGCONT)  # it runs again only to end, from the SIGTERM
     out, err = first.communicate(timeout=60)
     assert first.returncode != 0
     assert "stopped; each worker said above what became of its run" in err, out[-2000:] + err[-2000:]

@@ -392,6 +392,8 @@ def compute_table(study: Study) -> str:
         epochs, timed = info.get("epochs"), info.get("epochs_timed")
         if epochs and timed and timed < epochs:  # resumed: scaled to the whole run, and said so
             wall = f"{info['wall_s'] / 60 * epochs / timed:.1f} (from {timed} of {epochs} epochs, resumed)"
+        elif epochs and timed == 0:  # every epoch trained by a start that died before it said how long it took
+            wall = f"not timed (its {epochs} epochs ended under an earlier start)"
         lines.append(f"| {key} | {wall} | {info['matmul_gflops']:.0f} |")
     if len(lines) == 2:
         return ""

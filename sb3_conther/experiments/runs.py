@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import os
+import shutil
 import subprocess
 import sys
 from collections.abc import Callable, Sequence
@@ -152,6 +153,8 @@ class Run:
         """
         name = f"{self.variant} seed {self.seed}"
         if finished(folder, self.epochs, self.stop_when_solved):
+            # Killed after its model was saved but before its checkpoints went: they are of no more use.
+            shutil.rmtree(folder / "checkpoints", ignore_errors=True)
             return f"{name}: done before, kept"
         folder.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads)}

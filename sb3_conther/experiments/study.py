@@ -540,7 +540,9 @@ def run_cell(
         epochs = len(values["epoch"])
         info = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads, "epochs": epochs}
         starts = _starts(folder)
-        info.update(epochs_timed=epochs - resumes_from, versions=versions or (starts[-1]["versions"] if starts else {}))
+        # A kept run trained nothing here: its training's process died before it could say how long it took.
+        timed = 0 if kept else epochs - resumes_from
+        info.update(epochs_timed=timed, versions=versions or (starts[-1]["versions"] if starts else {}))
         earlier = earlier_starts(folder)
         if earlier:  # its first epochs ran under other versions: say which, and from where
             info["earlier_starts"] = earlier

@@ -50,7 +50,8 @@ class EpochEvalCallback(BaseCallback):
 
     With ``checkpoint_dir``, each epoch ends with a checkpoint (:mod:`sb3_conther.protocol.checkpoint`); a run started
     again with it continues from the last whole one as if never interrupted. They are deleted once the run has spent
-    its budget or is solved, unless ``keep_checkpoints``; a run stopped any other way (an exception, Ctrl-C) keeps them.
+    its budget or is solved (under rl_zoo3's train, once the model is saved), unless ``keep_checkpoints``; a run stopped
+    any other way (an exception, Ctrl-C) keeps them.
 
     :param episodes_per_epoch: Training episodes per epoch (50 in the paper).
     :param n_eval_episodes: Validation episodes after each epoch (10 in the paper).
@@ -87,6 +88,10 @@ class EpochEvalCallback(BaseCallback):
         self.checkpoint_dir = checkpoint_dir
         self._checkpointing = True  # False once the envs turned out not to pickle
         self.keep_checkpoints = keep_checkpoints
+        #: Leave the checkpoints to whoever saves the model (rl_zoo3's train, through ContextExperimentManager), who
+        #: calls :meth:`remove_checkpoints` after it: a run killed between its last epoch and its model's save
+        #: then continues from its last checkpoint instead of starting again.
+        self.remove_checkpoints_after_save = False
         self.stop_when_solved = stop_when_solved
         self.solved = False
         self.episodes_per_epoch = episodes_per_epoch
@@ -124,6 +129,8 @@ class EpochEvalCallback(BaseCallback):
         if not steps:
             return
         left = int(self.locals.get("total_timesteps", 0)) - self.model.num_timesteps
+        if left <= 0:  # resumed from its last epoch's checkpoint: nothing to train, nothing to warn about
+            return
         episodes_to_go = self.episodes_per_epoch - self.episodes % self.episodes_per_epoch
         if left < episodes_to_go * steps:
             warnings.warn(
@@ -204,11 +211,20 @@ class EpochEvalCallback(BaseCallback):
 
     def _on_training_end(self) -> None:
         self._end_epoch_if_due()
-        # rl_zoo3 calls this from a ``finally`` as well, after a crash or Ctrl-C: the checkpoints are
-        # deleted only when the run is whole (its budget spent, or solved), never from an unfinished one.
+        if not self.remove_checkpoints_after_save:
+            self.remove_checkpoints()
+
+    def remove_checkpoints(self) -> bool:
+        """
+        Delete the checkpoints if the run is whole (its budget spent, or solved) and they are not kept; say whether.
+
+        rl_zoo3 ends training from a ``finally`` as well, after a crash or Ctrl-C: an unfinished run keeps them.
+        """
         whole = self.solved or self.model.num_timesteps >= self.model._total_timesteps
-        if self.checkpoint_dir is not None and not self.keep_checkpoints and whole:
-            shutil.rmtree(self.checkpoint_dir, ignore_errors=True)
+        if self.checkpoint_dir is None or self.keep_checkpoints or not whole:
+            return False
+        shutil.rmtree(self.checkpoint_dir, ignore_errors=True)
+        return True
 
     def _collect_losses(self) -> None:
         updates = getattr(self.model, "_n_updates", 0)

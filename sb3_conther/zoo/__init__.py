@@ -188,7 +188,8 @@ class ContextExperimentManager(ExperimentManager):
       ``gradient_steps`` stay as the YAML states them.
     - ``--storage/--study-name/--trial-id`` reloads such a trial with the YAML's own settings kept
       (``concat_last_step``, the buffer class) and the trial's window length on the env wrapper.
-    - ``EpochEvalCallback`` writes next to the run's model, with resumable checkpoints per (env, seed).
+    - ``EpochEvalCallback`` writes next to the run's model, with resumable checkpoints per (env, seed), deleted only
+      once the model is saved.
     - ``-conf`` also names the YAML files shipped in the package (:func:`packaged_config`).
     """
 
@@ -258,7 +259,14 @@ class ContextExperimentManager(ExperimentManager):
                 # One place per (env, seed) that outlives the run folder: the same command started
                 # again after a crash or a kill continues from its last epoch instead of restarting.
                 callback.checkpoint_dir = os.path.join(self.log_path, f"{self.env_name}_seed{self.seed}.checkpoints")
+            callback.remove_checkpoints_after_save = True  # rl_zoo3's train saves the model after learn: see below
         super().learn(model)
+
+    def save_trained_model(self, model: BaseAlgorithm) -> None:
+        # A whole run's checkpoints go only once its model is on disk: killed before that, it resumes from them.
+        super().save_trained_model(model)
+        for callback in (callback for callback in self.callbacks if isinstance(callback, EpochEvalCallback)):
+            callback.remove_checkpoints()
 
     def _env_is_windowed(self) -> bool:
         """Whether the YAML's env carries a window (asked of one env built as the runs build it)."""
