@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -111,6 +112,13 @@ def test_killed_after_its_last_epoch_before_its_model_is_saved_it_resumes_from_t
     folder = out / "UR3Reach-v0" / "conther_v1" / "seed_3"
     assert not list(folder.rglob("*.zip"))
     assert [path.name for path in sorted((folder / "checkpoints").iterdir())][-1] == "epoch_0004"  # kept for it
+    # Started again with a smaller budget than its checkpoint reached, a copy of it says so and trains nothing.
+    smaller = [*COMPARE, "--out", str(tmp_path / "smaller")]
+    smaller[smaller.index("--epochs") + 1] = "3"
+    shutil.copytree(out, tmp_path / "smaller")
+    subprocess.run(smaller, capture_output=True, text=True, env=ENV, timeout=600)
+    log = (tmp_path / "smaller" / "UR3Reach-v0" / "conther_v1" / "seed_3" / "train.log").read_text()
+    assert "this run resumed at step 400, past its budget of 300 steps: it trains nothing" in log, log[-2000:]
     result = run(out)
     log = (folder / "train.log").read_text()
     assert "resuming from the end of epoch 4" in log, log[-2000:]

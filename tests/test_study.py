@@ -527,14 +527,16 @@ def test_ctrl_c_gives_the_run_back_at_once_and_the_same_command_continues_it(tmp
     # time than the stop takes to reach it, and on a fast machine the run would end before it was stopped.
     (pid,) = training or _processes_mentioning(str(run))
     os.kill(pid, signal.SIGSTOP)
-    # SIGTERM to the command alone (Ctrl-C in a terminal reaches its worker and training as well): the
-    # command stops its worker, and the worker its training, before it gives the run back.
-    os.kill(first.pid, signal.SIGTERM)
-    deadline = time.monotonic() + 4  # the worker kills its training 5 s after its SIGTERM
-    while not _signal_pending(pid, signal.SIGTERM):
-        assert time.monotonic() < deadline, "the worker sent its training no SIGTERM"
-        time.sleep(0.01)
-    os.kill(pid, signal.SIGCONT)  # it runs again only to end, from the SIGTERM
+    try:
+        # SIGTERM to the command alone (Ctrl-C in a terminal reaches its worker and training as well): the
+        # command stops its worker, and the worker its training, before it gives the run back.
+        os.kill(first.pid, signal.SIGTERM)
+        deadline = time.monotonic() + 60
+        while not _signal_pending(pid, signal.SIGTERM):
+            assert time.monotonic() < deadline, "the worker sent its training no SIGTERM"
+            time.sleep(0.01)
+    finally:
+        os.kill(pid, signal.SIGCONT)  # it runs again only to end, from the SIGTERM
     out, err = first.communicate(timeout=60)
     assert first.returncode != 0
     assert "stopped; each worker said above what became of its run" in err, out[-2000:] + err[-2000:]

@@ -60,11 +60,14 @@ def test_a_check_names_the_patch_when_rl_zoo3_moves(monkeypatch: pytest.MonkeyPa
 def test_overridden_methods_keep_rl_zoo3s_signatures() -> None:
     """ContextExperimentManager overrides these ExperimentManager methods (some private): same parameters."""
     base, ours = rl_zoo3.exp_manager.ExperimentManager, ContextExperimentManager
-    for name in ("read_hyperparameters", "load_trial", "_preprocess_hyperparams", "learn", "objective"):
+    for name in ("read_hyperparameters", "load_trial", "_preprocess_hyperparams", "learn", "save_trained_model", "objective"):
         assert name in vars(base), f"rl_zoo3's ExperimentManager has no {name} any more; ContextExperimentManager overrides it"
         assert list(inspect.signature(getattr(base, name)).parameters) == list(
             inspect.signature(getattr(ours, name)).parameters
         ), name
+    # A whole run's checkpoints go in save_trained_model, which rl_zoo3's train calls after learn.
+    train = inspect.getsource(rl_zoo3.train.train)
+    assert 0 < train.index("exp_manager.learn(model)") < train.index("exp_manager.save_trained_model(model)")
     # _preprocess_hyperparams resolves replay_buffer_class itself because rl_zoo3 evals the string (exp_manager.py:480).
     source = inspect.getsource(base._preprocess_hyperparams)
     assert '"replay_buffer_class"' in source and "eval(hyperparams[kwargs_key])" in source

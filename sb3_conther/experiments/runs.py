@@ -12,9 +12,9 @@ from __future__ import annotations
 import contextlib
 import csv
 import os
-import shutil
 import subprocess
 import sys
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -94,9 +94,11 @@ def complete(values: dict[str, np.ndarray], epochs: int, stop_when_solved: int |
 
 
 def finished(folder: Path, epochs: int, stop_when_solved: int | None = None) -> bool:
-    """Whether the run in ``folder`` has its model and is :func:`complete`."""
+    """Whether the run in ``folder`` has its model (a whole zip: SB3 writes it in place) and is :func:`complete`."""
     path = find_epochs(folder)
-    return path is not None and bool(list(path.parent.glob("*.zip"))) and complete(read_epochs(path), epochs, stop_when_solved)
+    if path is None or not any(zipfile.is_zipfile(model) for model in path.parent.glob("*.zip")):
+        return False
+    return complete(read_epochs(path), epochs, stop_when_solved)
 
 
 def episode_steps(env_id: str) -> int:
@@ -153,8 +155,6 @@ class Run:
         """
         name = f"{self.variant} seed {self.seed}"
         if finished(folder, self.epochs, self.stop_when_solved):
-            # Killed after its model was saved but before its checkpoints went: they are of no more use.
-            shutil.rmtree(folder / "checkpoints", ignore_errors=True)
             return f"{name}: done before, kept"
         folder.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads)}

@@ -129,7 +129,15 @@ class EpochEvalCallback(BaseCallback):
         if not steps:
             return
         left = int(self.locals.get("total_timesteps", 0)) - self.model.num_timesteps
-        if left <= 0:  # resumed from its last epoch's checkpoint: nothing to train, nothing to warn about
+        if left == 0:  # resumed from its last epoch's checkpoint: nothing to train, nothing to warn about
+            return
+        if left < 0:
+            warnings.warn(
+                f"EpochEvalCallback: this run resumed at step {self.model.num_timesteps}, past its budget of "
+                f"{self.model.num_timesteps + left} steps: it trains nothing and ends as it is. Start it with the "
+                f"budget it was begun with (rl_zoo3's -n), or delete {self.checkpoint_dir} to start afresh.",
+                stacklevel=2,
+            )
             return
         episodes_to_go = self.episodes_per_epoch - self.episodes % self.episodes_per_epoch
         if left < episodes_to_go * steps:
