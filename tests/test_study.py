@@ -264,7 +264,9 @@ def test_workers_dead_before_and_after_completing_lose_nothing_and_train_nothing
     spec = write_study(tmp_path, "crash", groups, 2)
     loaded, runs = study.Study.load(spec), tmp_path / "runs"
     storage = study.default_storage(loaded, runs)
-    queue = study.open_queue(loaded, storage, heartbeat=1, grace=2)  # nothing beats here: stale once reaped
+    # Nothing beats here but _train_claimed: a run is stale once reaped. Its publish may take up to grace - heartbeat
+    # seconds to retry the lost reply (4 s: on a loaded machine one commit can take a second, and 1 s was too short).
+    queue = study.open_queue(loaded, storage, heartbeat=1, grace=5)
     after, before = (f"UR3Reach-v0/conther_v1/seed_{seed}" for seed in (3, 4))
     assert study.enqueue(loaded, queue) == [after, before]
     cells = {cell.key: cell for cell in loaded.cells()}
@@ -287,7 +289,7 @@ def test_workers_dead_before_and_after_completing_lose_nothing_and_train_nothing
     assert study.recover(loaded, queue) == []
     assert sorted(path.name for path in results.iterdir()) == ["seed_4.csv.claim-1.pending", "seed_4.json.claim-1.pending"]
     # Found stale, it goes back to the queue; its dead attempt can no longer complete, so its files go.
-    time.sleep(2.5)
+    time.sleep(5.5)
     assert queue.reap() == 1 and study.recover(loaded, queue) == []
     assert not list(results.iterdir())
     # A new worker takes it and publishes the finished run under its own claim, training nothing; the reply
