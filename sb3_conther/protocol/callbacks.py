@@ -222,17 +222,15 @@ class EpochEvalCallback(BaseCallback):
         if not self.remove_checkpoints_after_save:
             self.remove_checkpoints()
 
-    def remove_checkpoints(self) -> bool:
+    def remove_checkpoints(self) -> None:
         """
-        Delete the checkpoints if the run is whole (its budget spent, or solved) and they are not kept; say whether.
+        Delete the checkpoints if the run is whole (its budget spent, or solved) and they are not kept.
 
         rl_zoo3 ends training from a ``finally`` as well, after a crash or Ctrl-C: an unfinished run keeps them.
         """
         whole = self.solved or self.model.num_timesteps >= self.model._total_timesteps
-        if self.checkpoint_dir is None or self.keep_checkpoints or not whole:
-            return False
-        shutil.rmtree(self.checkpoint_dir, ignore_errors=True)
-        return True
+        if self.checkpoint_dir is not None and not self.keep_checkpoints and whole:
+            shutil.rmtree(self.checkpoint_dir, ignore_errors=True)
 
     def _collect_losses(self) -> None:
         updates = getattr(self.model, "_n_updates", 0)

@@ -252,7 +252,7 @@ class ContextExperimentManager(ExperimentManager):
     def learn(self, model: BaseAlgorithm) -> None:
         check_replay_buffer(model)
         # The epoch metrics go next to the run's model and monitor files.
-        for callback in (callback for callback in self.callbacks if isinstance(callback, EpochEvalCallback)):
+        for callback in self._epoch_callbacks():
             if callback.log_path is None:
                 callback.log_path = self.save_path
             if callback.checkpoint_dir is None:
@@ -265,8 +265,11 @@ class ContextExperimentManager(ExperimentManager):
     def save_trained_model(self, model: BaseAlgorithm) -> None:
         # A whole run's checkpoints go only once its model is on disk: killed before that, it resumes from them.
         super().save_trained_model(model)
-        for callback in (callback for callback in self.callbacks if isinstance(callback, EpochEvalCallback)):
+        for callback in self._epoch_callbacks():
             callback.remove_checkpoints()
+
+    def _epoch_callbacks(self) -> list[EpochEvalCallback]:
+        return [callback for callback in self.callbacks if isinstance(callback, EpochEvalCallback)]
 
     def _env_is_windowed(self) -> bool:
         """Whether the YAML's env carries a window (asked of one env built as the runs build it)."""
