@@ -378,6 +378,23 @@ CLAIMS = [
             *(f"{wall('trajectory', SPIRAL, v, s):.1f}" for s in (1, 0) for v in ("conther_v1", "td3_her")),
         ],
     ),
+    # circle_long: UR3Circle-v0 for 60 epochs (seeds 0-1)
+    Claim(
+        "CONTHER-v1 {} and {}, TD3+HER {} and {} ({} and {} points)",
+        lambda: per_seed("circle_long", CIRCLE, "conther_v1", "td3_her"),
+    ),
+    Claim(
+        "success rate over epochs 16-20, 36-40 and 56-60: CONTHER-v1 {}, {} and {}, TD3+HER {}, {} and {}",
+        lambda: [f"{window('circle_long', CIRCLE, v, a, a + 4):.3f}" for v in ("conther_v1", "td3_her") for a in (16, 36, 56)],
+    ),
+    Claim(
+        "CONTHER-v1 took {}x TD3+HER's wall time ({} against {} min on average)",
+        lambda: [
+            f"{mean_wall('circle_long', CIRCLE, 'conther_v1') / mean_wall('circle_long', CIRCLE, 'td3_her'):.2f}",
+            f"{mean_wall('circle_long', CIRCLE, 'conther_v1'):.1f}",
+            f"{mean_wall('circle_long', CIRCLE, 'td3_her'):.1f}",
+        ],
+    ),
     # ablations: relabel_next, seed 0
     Claim(
         "its success rate stays between {} and {} over all {} epochs",
