@@ -89,7 +89,8 @@ def test_two_run_commands_started_together_train_every_run_exactly_once(tmp_path
 def test_a_killed_workers_run_is_finished_by_the_other_from_its_checkpoint_once(tmp_path: Path, postgres: str) -> None:
     # Ten epochs: the first worker is killed right after its first checkpoint, long before its run could end
     # (a quiet machine writes a few more of these tiny epochs between the poll that sees one and the kill).
-    spec = write_study(tmp_path, "pg_kill", [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [3]}], 10)
+    epochs = 10
+    spec = write_study(tmp_path, "pg_kill", [{"task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [3]}], epochs)
     runs = tmp_path / "runs"
     loaded = study.Study.load(spec)
     assert study.enqueue(loaded, study.open_queue(loaded, postgres, heartbeat=1, grace=4)) == ["UR3Reach-v0/conther_v1/seed_3"]
@@ -111,12 +112,12 @@ def test_a_killed_workers_run_is_finished_by_the_other_from_its_checkpoint_once(
     assert "1 runs finished" in out
     log = (run / "train.log").read_text()
     resumed = re.findall(r"sb3_conther: resuming from the end of epoch (\d+)", log)
-    assert len(resumed) == 1 and 1 <= int(resumed[0]) < 10, log[-3000:]  # from a checkpoint, once
+    assert len(resumed) == 1 and 1 <= int(resumed[0]) < epochs, log[-3000:]  # from a checkpoint, once
     assert len(zoo_runs(run)) == 2  # the killed process and the second worker's, no third
     assert queue_rows(spec, postgres) == {"UR3Reach-v0/conther_v1/seed_3": ("complete", 2)}
     rows = list(csv.DictReader(open(tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_3.csv")))
-    assert [row["epoch"] for row in rows] == [str(n) for n in range(1, 11)]
-    assert [row["episodes"] for row in rows] == [str(2 * n) for n in range(1, 11)]
+    assert [row["epoch"] for row in rows] == [str(n) for n in range(1, epochs + 1)]
+    assert [row["episodes"] for row in rows] == [str(2 * n) for n in range(1, epochs + 1)]
 
 
 ENQUEUE = """
