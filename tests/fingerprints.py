@@ -4,20 +4,20 @@ Fingerprints of trained models: what a refactor must leave bit for bit the same.
 Each case builds a seeded model on a UR3 task, trains it briefly (real env steps, real gradient
 steps), and records a hash of every parameter and the exact deterministic actions and critic values
 on a fixed batch of observations. ``tests/data/fingerprints_0.3.0.json`` holds those of sb3_conther
-0.3.0, written by::
+0.3.0, one record a machine, each written by 0.3.0's code on that machine::
 
-    python -m tests.fingerprints --write tests/data/fingerprints_0.3.0.json
+    python -m tests.fingerprints --write tests/data/fingerprints_0.3.0.json --code "sb3_conther 0.3.0 (5afc89c)"
 
-Float results depend on the CPU kernels torch dispatches to (``torch.backends.cpu.get_cpu_capability``):
-the record carries that tag, and bit-for-bit comparisons hold on machines with the same one.
+Float results depend on more than torch's CPU capability (:mod:`tests.machine`): each record carries
+its machine's whole identity, and bit-for-bit comparisons are made only on a machine with the same one.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import hashlib
 import json
-import platform
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -31,6 +31,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 
 import conther_envs  # noqa: F401  (registers the UR3 tasks)
 from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper
+from tests import machine
 
 SMALL = dict(d_model=16, n_heads=2, n_layers=1, ff_dim=32, net_arch=[32, 32, 32])
 TRAIN: dict[str, Any] = dict(
@@ -88,11 +89,6 @@ CASES: dict[str, Callable[[], Any]] = {
 }
 
 
-def machine_tag() -> str:
-    """What float results depend on: the torch version and the CPU kernels it dispatches to."""
-    return f"torch {th.__version__}, {platform.machine()}, {th.backends.cpu.get_cpu_capability()}"
-
-
 def _observations(model: Any, n: int = 16) -> dict[str, np.ndarray]:
     """A fixed batch: the env's own observations along a seeded random walk."""
     env = model.get_env()
@@ -146,15 +142,22 @@ def _fingerprint(name: str, models: Path | None) -> dict[str, Any]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--write", type=Path, required=True, help="the JSON file to write")
+    parser.add_argument("--write", type=Path, required=True, help="the JSON file to add this machine's record to")
     parser.add_argument("--code", required=True, help="which code this is, e.g. 'sb3_conther 0.3.0 (5afc89c)'")
     parser.add_argument("--models", type=Path, default=None, help="also save these cases' models and actions here")
     parser.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     args = parser.parse_args()
-    record = {"code": args.code, "machine": machine_tag(), "steps": STEPS}
-    record["cases"] = {name: fingerprint(name, args.models) for name in args.cases}
-    args.write.write_text(json.dumps(record, indent=1) + "\n")
-    print(f"wrote {len(args.cases)} fingerprints to {args.write} ({record['machine']})")
+    here = machine.identity()
+    file = json.loads(args.write.read_text()) if args.write.exists() else {"code": args.code, "steps": STEPS, "machines": []}
+    if (file["code"], file["steps"]) != (args.code, STEPS):
+        parser.error(f"{args.write} holds {file['code']} at {file['steps']} steps, not {args.code} at {STEPS}: use a new file")
+    # This machine's record replaces any earlier one of the same machine; the others stay.
+    others = [record for record in file["machines"] if machine.differences(record["machine"], here)]
+    cases = {name: fingerprint(name, args.models) for name in args.cases}
+    written_by = f"tests/fingerprints.py, {datetime.date.today().isoformat()}"
+    file["machines"] = [{"machine": here, "written_by": written_by, "cases": cases}, *others]
+    args.write.write_text(json.dumps(file, indent=1) + "\n")
+    print(f"wrote {len(cases)} fingerprints of {here['cpu']} to {args.write}; it holds {len(file['machines'])} machines")
 
 
 if __name__ == "__main__":

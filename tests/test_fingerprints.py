@@ -1,9 +1,11 @@
-"""The same numbers as sb3_conther 0.3.0, bit for bit, and older saved models that load and act as before."""
+"""0.3.0's numbers, bit for bit where the machine is proven, and older saved models that act as before."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -12,37 +14,105 @@ from sb3_contrib import TQC
 
 import conther_envs  # noqa: F401
 from sb3_conther import CONTHER, ContextWindowWrapper
-from tests import fingerprints
+from tests import fingerprints, machine
 
 DATA = Path(__file__).resolve().parent / "data"
 RECORD = json.loads((DATA / "fingerprints_0.3.0.json").read_text())
+LEGACY = [("conther_0.2.0_reach_k3", CONTHER), ("conther_0.3.0_reach_k3", CONTHER), ("tqc_0.3.0_reach_k3", TQC)]
 
 
-@pytest.mark.parametrize("case", list(RECORD["cases"]))
-def test_training_gives_0_3_0s_numbers(case: str) -> None:
-    """Seeded short runs: every parameter, the actions and the critic values of 0.3.0 (5afc89c)."""
-    expected, got = RECORD["cases"][case], fingerprints.fingerprint(case)
-    assert got["n_updates"] == expected["n_updates"]
-    if fingerprints.machine_tag() != RECORD["machine"]:
-        # Other CPU kernels round differently: the same model, to float precision.
+def check_fingerprint(case: str, got: Mapping[str, Any], here: Mapping[str, str]) -> None:
+    """
+    ``got`` is the model of every record to float precision, and bit for bit that of the record made on ``here``.
+
+    Skips, naming the identity fields that differ, where no record was made on this machine.
+    """
+    for record in RECORD["machines"]:
+        expected = record["cases"][case]
+        assert got["n_updates"] == expected["n_updates"]
+        # Other CPUs round differently: the same model to float precision (1.2e-7 between two AVX2 makes).
         np.testing.assert_allclose(got["actions"], expected["actions"], atol=1e-4)
         assert got["parameter_sum"] == pytest.approx(expected["parameter_sum"], rel=1e-4)
-        pytest.skip(f"bit-for-bit needs {RECORD['machine']}; this is {fingerprints.machine_tag()} (close to 1e-4: checked)")
+    record, why = machine.bit_for_bit_with(RECORD["machines"], here)
+    if record is None:
+        pytest.skip(f"bit for bit only on a recorded machine ({why}); close to 1e-4 to every record: checked")
+    expected = record["cases"][case]
     assert got["parameters"] == expected["parameters"]
     assert got["actions_hash"] == expected["actions_hash"] and got["q_hash"] == expected["q_hash"]
 
 
-@pytest.mark.parametrize(
-    ("name", "algo"), [("conther_0.2.0_reach_k3", CONTHER), ("conther_0.3.0_reach_k3", CONTHER), ("tqc_0.3.0_reach_k3", TQC)]
-)
+@pytest.fixture(scope="module")
+def sac_fingerprint() -> dict[str, Any]:
+    return fingerprints.fingerprint("sac_context_reach_k3")
+
+
+@pytest.mark.parametrize("case", list(fingerprints.CASES))
+def test_training_gives_0_3_0s_numbers(case: str) -> None:
+    """Seeded short runs: every parameter, the actions and the critic values of 0.3.0 (5afc89c)."""
+    check_fingerprint(case, fingerprints.fingerprint(case), machine.identity())
+
+
+def test_every_case_is_recorded_on_every_machine() -> None:
+    for record in RECORD["machines"]:
+        assert set(record["cases"]) == set(fingerprints.CASES), record["written_by"]
+
+
+def test_another_cpu_of_the_same_capability_checks_to_tolerance_and_says_which_identity_differs(
+    sac_fingerprint: dict[str, Any],
+) -> None:
+    """The failure this guards against: an AVX2 CPU of another make rounds SAC's step differently (1.2e-7)."""
+    recorded = RECORD["machines"][0]["machine"]
+    other = {**recorded, "cpu": "GenuineIntel family 6 model 85 stepping 7: Intel Xeon"}
+    perturbed = {**sac_fingerprint, "parameters": {key: "0" * 64 for key in sac_fingerprint["parameters"]}}
+    with pytest.raises(pytest.skip.Exception, match=r"cpu: 'GenuineIntel family 6 .*' here, 'AuthenticAMD .*' recorded"):
+        check_fingerprint("sac_context_reach_k3", perturbed, other)
+    # The tolerance still bites: a model off by more than float rounding fails on any machine.
+    wrong = {**sac_fingerprint, "actions": (np.asarray(sac_fingerprint["actions"]) + 1e-3).tolist()}
+    with pytest.raises(AssertionError):
+        check_fingerprint("sac_context_reach_k3", wrong, other)
+
+
+def test_the_recording_machine_checks_bit_for_bit(sac_fingerprint: dict[str, Any]) -> None:
+    """With the recorded identity (faked here on other machines), a hash off by one bit fails."""
+    recorded = RECORD["machines"][0]["machine"]
+    expected = RECORD["machines"][0]["cases"]["sac_context_reach_k3"]
+    # The recorded model itself, to float precision of every record, passes bit for bit on its machine ...
+    check_fingerprint("sac_context_reach_k3", {**sac_fingerprint, **expected}, recorded)
+    # ... and one parameter's hash changed fails there, though it is the same model to float precision.
+    parameters = dict(expected["parameters"])
+    parameters[next(iter(parameters))] = "0" * 64
+    with pytest.raises(AssertionError):
+        check_fingerprint("sac_context_reach_k3", {**sac_fingerprint, **expected, "parameters": parameters}, recorded)
+
+
+def test_a_record_without_the_cpu_never_checks_bit_for_bit() -> None:
+    """The first record (2026-12-17) kept only torch's tag: no machine can prove it is that one."""
+    first = RECORD["machines"][-1]
+    assert "cpu" not in first["machine"]
+    here = {**machine.identity(), **first["machine"]}
+    record, why = machine.bit_for_bit_with([first], here)
+    assert record is None and "cpu: " in why and "not recorded" in why
+
+
+def test_identity_names_what_decides_rounding() -> None:
+    here = machine.identity()
+    assert set(here) == {"torch", "arch", "cpu_capability", "cpu", "cache", "simd", "blas", "onednn"}
+    assert all(isinstance(value, str) and value for value in here.values())
+    assert machine.differences(here, here) == []
+    assert machine.differences({**here, "blas": "2025.0"}, here) == [f"blas: {here['blas']!r} here, '2025.0' recorded"]
+
+
+@pytest.mark.parametrize(("name", "algo"), LEGACY)
 def test_models_saved_by_older_versions_load_and_act_as_before(name: str, algo: type) -> None:
     saved = np.load(DATA / "legacy" / f"{name}.npz")
     obs = {key.removeprefix("obs_"): saved[key] for key in saved.files if key.startswith("obs_")}
     model = algo.load(DATA / "legacy" / f"{name}.zip", env=ContextWindowWrapper(gym.make("UR3Reach-v0"), 3), device="cpu")
     actions, _ = model.predict(obs, deterministic=True)
-    if fingerprints.machine_tag() != RECORD["machine"] or "0.2.0" in name:
-        # 0.3.0 reordered float operations in the encoder: 0.2.0's models act the same to float rounding
-        # (6e-8 here, against 0 when 0.2.0's own code reloads them).
-        np.testing.assert_allclose(actions, saved["actions"], atol=1e-6)
-    else:
-        np.testing.assert_array_equal(actions, saved["actions"])
+    # The actions saved beside the model, to float rounding: 0.3.0 reordered float operations in the encoder,
+    # so 0.2.0's models act the same to 6e-8; other CPUs round differently.
+    np.testing.assert_allclose(actions, saved["actions"], atol=1e-6)
+    record, why = machine.bit_for_bit_with(RECORD["machines"], machine.identity())
+    if record is None:
+        pytest.skip(f"bit for bit only on a recorded machine ({why}); close to 1e-6: checked")
+    # Bit for bit what 0.3.0's code does with this file on this machine.
+    assert fingerprints._hex(actions) == record["loaded_actions"][name]
