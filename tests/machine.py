@@ -11,12 +11,15 @@ one recorded beside it (:func:`bit_for_bit_with`), and to float tolerance everyw
 
 from __future__ import annotations
 
+import os
 import platform
 import re
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
+import mujoco
+import numpy as np
 import torch as th
 
 from sb3_conther.experiments.provenance import cpu_model
@@ -26,6 +29,13 @@ SIMD_FLAGS = (
     "sse4_2", "avx", "f16c", "fma", "avx2", "avx_vnni", "avx512f", "avx512dq", "avx512bw", "avx512vl",
     "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8",
 )  # fmt: skip
+
+
+#: Environment variables that choose MKL's, oneDNN's or ATen's kernels.
+KERNEL_ENV = (
+    *("MKL_CBWR", "MKL_ENABLE_INSTRUCTIONS", "MKL_DEBUG_CPU_TYPE"),
+    *("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA", "ATEN_CPU_CAPABILITY"),
+)
 
 
 def _cpuinfo(field: str) -> str:
@@ -56,6 +66,11 @@ def identity() -> dict[str, str]:
         "simd": " ".join(flag for flag in SIMD_FLAGS if flag in flags) or "unknown",
         "blas": _library(r"Math Kernel Library Version ([^\n]*?)(?: for |\n)"),
         "onednn": _library(r"MKL-DNN (v[^\n]*)"),
+        # The physics of the fingerprints' UR3 tasks, and the arrays around them.
+        "mujoco": mujoco.__version__,
+        "numpy": np.__version__,
+        # Settings that change MKL's and ATen's code paths on the same CPU (MKL_CBWR flips bits, for one).
+        "kernel_env": " ".join(f"{name}={os.environ[name]}" for name in KERNEL_ENV if name in os.environ) or "none",
     }
 
 

@@ -7,6 +7,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize
 
@@ -182,3 +183,79 @@ def test_a_budget_below_one_epoch_is_told_with_how_to_shorten_epochs() -> None:
         callback = EpochEvalCallback(episodes_per_epoch=2, n_eval_episodes=1)
         _model(train).learn(100, callback=callback)  # two episodes of 50 steps: one epoch, no warning
     assert len(callback.history) == 1
+
+
+def _recompute_diagnostics(model: Any, env: VecEnv, episodes: int) -> dict[str, float]:
+    """The diagnostics by hand: predict, step, and the critic called directly, over ``episodes`` episodes of ``env``."""
+    actions, q_start, returns, distances = [], [], [], []
+    obs = env.reset()
+    for _ in range(episodes):
+        discounted, weight, first = 0.0, 1.0, True
+        while True:
+            action, _ = model.predict(obs, deterministic=True)
+            scaled = model.policy.scale_action(action)  # UR3's box is [-1, 1]: the same numbers
+            if first:
+                with th.no_grad():
+                    tensors, _ = model.policy.obs_to_tensor(obs)
+                    q_start.append(float(model.critic(tensors, th.as_tensor(scaled))[0]))
+                first = False
+            obs, reward, done, info = env.step(action)
+            actions.append(scaled[0])
+            discounted += weight * float(reward[0])
+            weight *= model.gamma
+            if done[0]:
+                last = info[0]["terminal_observation"]
+                distances.append(float(np.linalg.norm(last["achieved_goal"] - last["desired_goal"][-1])))
+                returns.append(discounted)
+                break
+    magnitude = np.abs(np.array(actions))
+    return {
+        "mean_abs_action": float(magnitude.mean()),
+        "saturated_share": float(np.mean(magnitude > 0.95)),
+        "q_start": float(np.mean(q_start)),
+        "start_return": float(np.mean(returns)),
+        "overestimation": float(np.mean(np.subtract(q_start, returns))),
+        "final_distance": float(np.mean(distances)),
+    }
+
+
+def _seeded_validation_env(seed: int) -> VecEnv:
+    env = DummyVecEnv([lambda: ContextWindowWrapper(Monitor(gym.make("UR3Reach-v0"), info_keywords=("is_success",)), 2)])
+    env.seed(seed)
+    return env
+
+
+def test_validation_diagnostics_are_the_actions_critic_and_returns_recomputed_by_hand(tmp_path) -> None:
+    train = DummyVecEnv([lambda: ContextWindowWrapper(Monitor(gym.make("UR3Reach-v0")), 2)])
+    model = _model(train, gamma=0.9, gradient_steps=5, train_freq=(1, "episode"))
+    callback = EpochEvalCallback(episodes_per_epoch=2, n_eval_episodes=2, log_path=str(tmp_path))
+    model.learn(200, callback=callback)
+    # Every epoch's row carries them, in epochs.csv too.
+    header = (tmp_path / "epochs.csv").read_text().splitlines()[0].split(",")
+    assert header[-6:] == ["mean_abs_action", "saturated_share", "q_start", "start_return", "overestimation", "final_distance"]
+    assert all(np.isfinite(row["q_start"]) and row["final_distance"] > 0 for row in callback.history)
+    # The same episodes validated and recomputed: the same seeded goals.
+    callback.eval_env = _seeded_validation_env(5)
+    measured = callback.validate()
+    expected = _recompute_diagnostics(model, _seeded_validation_env(5), episodes=2)
+    for key, value in expected.items():
+        assert measured[key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
+    # A return of -1 every step but where successful: the discounted return is bounded by the geometric sum.
+    assert -1 / (1 - 0.9) <= measured["start_return"] <= 0
+
+
+def test_an_actor_at_its_tanh_bounds_is_all_saturated() -> None:
+    train = DummyVecEnv([lambda: ContextWindowWrapper(Monitor(gym.make("UR3Reach-v0")), 2)])
+    model = _model(train)
+    callback = EpochEvalCallback(episodes_per_epoch=2, n_eval_episodes=1)
+    model.learn(100, callback=callback)
+    last = model.actor.mu[-2]  # the linear layer before the tanh
+    with th.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(th.tensor([10.0, -10.0, 10.0, -10.0, 10.0, -10.0]))
+    measured = callback.validate()
+    assert measured["saturated_share"] == 1.0 and measured["mean_abs_action"] == pytest.approx(np.tanh(10.0))
+    with th.no_grad():
+        last.bias.fill_(0.5)  # tanh(0.5) = 0.46: none saturated
+    measured = callback.validate()
+    assert measured["saturated_share"] == 0.0 and measured["mean_abs_action"] == pytest.approx(np.tanh(0.5))

@@ -96,7 +96,9 @@ def test_a_record_without_the_cpu_never_checks_bit_for_bit() -> None:
 
 def test_identity_names_what_decides_rounding() -> None:
     here = machine.identity()
-    assert set(here) == {"torch", "arch", "cpu_capability", "cpu", "cache", "simd", "blas", "onednn"}
+    assert set(here) == {
+        *("torch", "arch", "cpu_capability", "cpu", "cache", "simd", "blas", "onednn", "mujoco", "numpy", "kernel_env")
+    }
     assert all(isinstance(value, str) and value for value in here.values())
     assert machine.differences(here, here) == []
     assert machine.differences({**here, "blas": "2025.0"}, here) == [f"blas: {here['blas']!r} here, '2025.0' recorded"]

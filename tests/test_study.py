@@ -24,6 +24,7 @@ from sqlalchemy.exc import OperationalError
 
 from sb3_conther import study
 from sb3_conther.experiments import report as reports
+from sb3_conther.experiments.provenance import cpu_model, source_commit
 from sb3_conther.experiments.run_queue import Claim
 from sb3_conther.experiments.runs import find_epochs, read_epochs
 
@@ -548,7 +549,10 @@ def test_ctrl_c_gives_the_run_back_at_once_and_the_same_command_continues_it(tmp
     assert queue_rows(spec, storage) == {"UR3Reach-v0/conther_v1/seed_6": ("waiting", 0)}  # no attempt spent
     # Its first start is on record; say it ran under MuJoCo 4.1.0, as an older venv of this checkout would have.
     (first_start,) = [json.loads(line) for line in (run / "starts.jsonl").read_text().splitlines()]
-    assert first_start == {"from_epoch": 0, "versions": study.library_versions()}
+    # Each start names the machine and the code it ran on, beside the library versions.
+    here = {"cpu": cpu_model(), "commit": source_commit()}
+    assert first_start == {"from_epoch": 0, "versions": study.library_versions(), **here}
+    assert re.fullmatch(r"[0-9a-f]{40}(-dirty)?|unknown", first_start["commit"]) and "family" in first_start["cpu"]
     first_start["versions"]["mujoco"] = "4.1.0"
     (run / "starts.jsonl").write_text(json.dumps(first_start) + "\n")
     again = cli(*command[3:], timeout=600)
@@ -561,6 +565,7 @@ def test_ctrl_c_gives_the_run_back_at_once_and_the_same_command_continues_it(tmp
     # The JSON holds the last start's versions and names the earlier one, whose epochs it kept.
     compute = json.loads((tmp_path / "results" / "UR3Reach-v0" / "conther_v1" / "seed_6.json").read_text())
     assert compute["versions"] == study.library_versions() and compute["earlier_starts"] == [first_start]
+    assert (compute["cpu"], compute["commit"]) == (cpu_model(), source_commit())
     assert f"MuJoCo of the runs: 4.1.0, then {mujoco.__version__} (1)." in reports.compute_table(study.Study.load(spec))
 
 

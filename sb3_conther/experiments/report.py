@@ -377,6 +377,85 @@ def plot_cells(study: Study, out: Path) -> Path | None:
     return plot_curves(study, curves, f"{study.name}: mean over seeds", out / "cells.png", bands=False)
 
 
+#: The validation diagnostics the report shows beside success (CSV column, heading, digits); runs of 0.4.0 and
+#: earlier have none of them.
+DIAGNOSTIC_COLUMNS = (
+    ("saturated_share", "saturated share (abs a > 0.95)", 3),
+    ("mean_abs_action", "mean abs action", 3),
+    ("overestimation", "overestimation Q(s0, mu(s0)) - return", 2),
+    ("final_distance", "final distance (m)", 3),
+)
+
+
+def _arms(study: Study) -> dict[str, tuple[str, str]]:
+    """Every set of runs the report compares: ``group`` (a factorial cell) or ``group/variant``, -> (group, variant)."""
+    arms: dict[str, tuple[str, str]] = {}
+    for cell in study.cells():
+        name = cell.group if study.factors else f"{cell.group}/{cell.variant}"
+        arms.setdefault(name, (cell.group, cell.variant))
+    return arms
+
+
+def diagnostics_table(study: Study, last: int = 5) -> str:
+    """
+    Per arm, the validation diagnostics (:data:`DIAGNOSTIC_COLUMNS`) beside success: the mean over its seeds of each
+    run's mean over the last ``last`` epochs, with the 95 % bootstrap interval. Empty when no run recorded them.
+    """
+    rows = []
+    for name, (group, variant) in _arms(study).items():
+        runs = _variant_runs(study, group, variant)
+        if not runs or not any("saturated_share" in run for run in runs.values()):
+            continue
+        success = _mean_interval(_metrics(runs, last)["success"])
+        cells = []
+        for column, _, digits in DIAGNOSTIC_COLUMNS:
+            values = np.array([np.mean(run[column][-last:]) if column in run else math.nan for run in runs.values()])
+            cells.append(_mean_interval(values[~np.isnan(values)], digits) if np.any(~np.isnan(values)) else "n/a")
+        rows.append(f"| {name} | {len(runs)} | {success} | " + " | ".join(cells) + " |")
+    if not rows:
+        return ""
+    heading = " | ".join(title for _, title, _ in DIAGNOSTIC_COLUMNS)
+    return "\n".join(
+        [
+            f"Diagnostics of the deterministic validation actions, means over the last {last} epochs [95 % bootstrap "
+            "interval over seeds]; the actions in the actor's [-1, 1] units; overestimation in units of return "
+            "(its episode's discounted return left out of the critic's value at the episode's start):",
+            "",
+            f"| arm | seeds | success rate (paper's metric) | {heading} |",
+            "|---|---|---|" + "---|" * len(DIAGNOSTIC_COLUMNS),
+            *rows,
+        ]
+    )
+
+
+def _run_versions(path: Path) -> list[dict[str, str]]:
+    """The library versions of every start whose epochs a run's results keep (its JSON's; none if it recorded none)."""
+    info = json.loads(path.read_text())
+    return [start.get("versions", {}) for start in [*info.get("earlier_starts", []), info] if start.get("versions")]
+
+
+def versions_note(study: Study) -> str:
+    """
+    A line per library whose recorded version differs between the arms the report compares, naming which arm ran
+    under which; empty when they agree. Runs that recorded no versions (before 0.4.0) are left out of the comparison.
+    """
+    seen: dict[str, dict[str, set[str]]] = {}  # library -> version -> arms
+    for name, (group, variant) in _arms(study).items():
+        for path in sorted((study.group_results(group) / variant).glob("seed_*.json")):
+            for versions in _run_versions(path):
+                for library, value in versions.items():
+                    seen.setdefault(library, {}).setdefault(value, set()).add(name)
+    lines = []
+    for library, by_version in seen.items():
+        arms_of = {version: arms for version, arms in by_version.items()}
+        if len(arms_of) > 1 and any(arms != next(iter(arms_of.values())) for arms in arms_of.values()):
+            parts = [f"{version} ({', '.join(sorted(arms))})" for version, arms in sorted(arms_of.items())]
+            lines.append(f"- {library}: " + "; ".join(parts))
+    if not lines:
+        return ""
+    return "\n".join(["The arms compared here ran under different library versions (from each run's JSON):", "", *lines])
+
+
 def compute_table(study: Study) -> str:
     """Wall time and machine speed per finished run, from the ``.json`` files beside the CSVs."""
     lines = ["| run | wall time (min) | matmul GFLOP/s at its start |", "|---|---|---|"]
@@ -422,6 +501,9 @@ def report(study: Study, last: int = 5) -> str:
             parts.append(table + (f"\n\n![{group}]({figure.name})" if figure else ""))
         if study.contrasts:
             parts.append(contrasts_section(study, last))
+    for extra in (diagnostics_table(study, last), versions_note(study)):
+        if extra:
+            parts.append(extra)
     compute = compute_table(study)
     if compute:
         parts.append("Compute per run (one torch thread each; machines differ about 3x, so the matmul speed):\n\n" + compute)

@@ -46,12 +46,12 @@ from typing import Any
 import gymnasium as gym
 import mujoco
 import numpy as np
-import torch as th
 import yaml
 from sqlalchemy.exc import OperationalError
 
 from sb3_conther.data import HYPERPARAMS, STUDIES
 from sb3_conther.experiments import runs as runner
+from sb3_conther.experiments.provenance import cpu_model, library_versions, matmul_gflops, source_commit
 from sb3_conther.experiments.report import read_results, report, update_docs, update_readme
 from sb3_conther.experiments.run_queue import Claim, Heartbeat, RunQueue, worker_name
 from sb3_conther.experiments.runs import VARIANTS, Run
@@ -378,10 +378,11 @@ def recover(study: Study, queue: RunQueue) -> list[str]:
         found = sorted(written.parent.glob(f"{prefix}*.pending")) if row is not None else []
         done = bool(found) and committed(study, cell)
         for path in found:
-            token = path.name.removeprefix(prefix).removesuffix(".pending")
-            if not token.isdigit():
+            name = path.name.removeprefix(prefix).removesuffix(".pending")
+            if row is None or not name.isdigit():
                 continue
-            token, held = int(token), row["claim"] == int(token)
+            token = int(name)
+            held = row["claim"] == token
             try:  # another process on this disk may move or delete the same files meanwhile: then skip them
                 if held and row["state"] == "complete" and not done:
                     if runner.complete(runner.read_epochs(path), cell.epochs, study.stop_when_solved):
@@ -410,51 +411,22 @@ def enqueue(study: Study, queue: RunQueue, only: Sequence[str] | None = None) ->
     return queue.enqueue(wanted, ranks)
 
 
-def matmul_gflops(size: int = 1024, repeats: int = 5) -> float:
-    """This machine's float32 matmul throughput now (GFLOP/s), measured the way benchmarks/update.py does."""
-    a, b = th.randn(size, size), th.randn(size, size)
-    a @ b
-    start = time.perf_counter()
-    for _ in range(repeats):
-        a @ b
-    return 2 * size**3 * repeats / (time.perf_counter() - start) / 1e9
-
-
-#: The distributions whose releases change a run's numbers; each run's JSON records their versions.
-RECORDED = ("sb3-conther", "torch", "stable-baselines3", "mujoco", "gymnasium", "numpy")
-
-
-def library_versions() -> dict[str, str]:
-    """
-    The installed versions of :data:`RECORDED` (MuJoCo 4.2.0, for one, steps the UR3 differently from 4.1.0).
-
-    A resumed run's JSON holds those of its last start, the one its wall time covers, and lists the
-    earlier starts whose epochs it kept when their versions differ (:func:`earlier_starts`).
-    """
-    from importlib.metadata import PackageNotFoundError, version
-
-    def installed(name: str) -> str:
-        try:
-            return version(name)
-        except PackageNotFoundError:  # run from a checkout without installing it: say so, do not fail the run
-            return "not installed"
-
-    return {name: installed(name) for name in RECORDED}
-
-
 #: One line per start of a run, in its folder: the epoch it continued from and the library versions.
 STARTS = "starts.jsonl"
 #: The compute of a run's training, in its folder, copied into the results beside its CSV.
 COMPUTE = "compute.json"
 
 
-def record_start(folder: Path, from_epoch: int) -> dict[str, str]:
-    """Add a line for this start of the run in ``folder`` (the epoch it continues from, the versions); the versions."""
-    versions = library_versions()
+def record_start(folder: Path, from_epoch: int) -> dict[str, Any]:
+    """
+    Add a line for this start of the run in ``folder`` and return it: the epoch it continues from, the library
+    versions, the CPU and the source commit.
+    """
+    start = {"from_epoch": from_epoch, "versions": library_versions(), "cpu": cpu_model(), "commit": source_commit()}
     folder.mkdir(parents=True, exist_ok=True)
     with (folder / STARTS).open("a") as file:
-        file.write(json.dumps({"from_epoch": from_epoch, "versions": versions}) + "\n")
-    return versions
+        file.write(json.dumps(start) + "\n")
+    return start
 
 
 def _starts(folder: Path) -> list[dict[str, Any]]:
@@ -522,7 +494,7 @@ def run_cell(
     resumes_from = int(latest.name.removeprefix("epoch_")) if latest is not None else 0
     # A finished run is kept, not started again: its record of starts stays as it is.
     kept = runner.finished(folder, cell.epochs, study.stop_when_solved)
-    versions = None if kept else record_start(folder, resumes_from)
+    this_start = None if kept else record_start(folder, resumes_from)
     gflops = matmul_gflops()
     start = time.perf_counter()
     message = run.train(folder, should_stop)
@@ -535,19 +507,23 @@ def run_cell(
         raise RuntimeError(f"{cell.key}: {len(values.get('epoch', []))} of {cell.epochs} epochs after training; see {folder}")
     value = float(np.mean(values["success_rate"][-5:]))
     compute = written.with_suffix(".json")
-    if versions is not None or not (folder / COMPUTE).is_file():
+    if this_start is not None or not (folder / COMPUTE).is_file():
         # A resumed run's wall time covers the epochs after its checkpoint only: say how many.
         epochs = len(values["epoch"])
-        info = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads, "epochs": epochs}
+        info: dict[str, Any] = {"wall_s": round(wall, 1), "matmul_gflops": round(gflops, 1), "torch_threads": threads}
+        info["epochs"] = epochs
         starts = _starts(folder)
         # A kept run trained nothing here: its training's process died before it could say how long it took.
         timed = 0 if kept else epochs - resumes_from
-        info.update(epochs_timed=timed, versions=versions or (starts[-1]["versions"] if starts else {}))
+        last = this_start or (starts[-1] if starts else {})
+        info.update(epochs_timed=timed, versions=last.get("versions", {}))
+        # The machine and the code of the start the wall time covers (runs begun before 0.5.0 recorded neither).
+        info.update({key: last[key] for key in ("cpu", "commit") if key in last})
         earlier = earlier_starts(folder)
         if earlier:  # its first epochs ran under other versions: say which, and from where
             info["earlier_starts"] = earlier
         info_text = json.dumps(info) + "\n"
-        if versions is not None:  # the compute of a training; a kept run of an older version has none to keep
+        if this_start is not None:  # the compute of a training; a kept run of an older version has none to keep
             _write_synced(folder / COMPUTE, info_text)
     else:
         info_text = (folder / COMPUTE).read_text()
@@ -555,7 +531,7 @@ def run_cell(
     written.parent.mkdir(parents=True, exist_ok=True)
     # The CSV first: recover() looks for staged CSVs, and deletes a dead attempt's JSON with its CSV.
     _write_synced(staged(written, token), found.read_text())
-    if versions is not None or not compute.is_file():  # a kept run's results keep the compute of its training
+    if this_start is not None or not compute.is_file():  # a kept run's results keep the compute of its training
         _write_synced(staged(compute, token), info_text)
     if publish is not None and not publish(value):
         # Left staged: the completion may have committed with its reply lost. recover() moves them in if

@@ -10,6 +10,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
@@ -20,10 +21,14 @@ from sb3_conther.core.buffers import check_replay_buffer
 from sb3_conther.core.wrappers import ContextWindowWrapper, window_len_of
 from sb3_conther.protocol.checkpoint import EnvsNotPicklable, latest_checkpoint, load_checkpoint, save_checkpoint
 
-#: What :meth:`EpochEvalCallback.validate` measures.
+#: What :meth:`EpochEvalCallback.validate` measures: success and reward, then the diagnostics of the actor.
 VALIDATION_METRICS = ("success_rate", "final_success_rate", "mean_reward", "mean_episode_return")
+#: What the validation episodes tell about the policy and its critic (:meth:`EpochEvalCallback.validate`).
+DIAGNOSTICS = ("mean_abs_action", "saturated_share", "q_start", "start_return", "overestimation", "final_distance")
+#: A component of the actor's action in [-1, 1] beyond this is counted as saturated at tanh's bounds.
+SATURATED = 0.95
 #: Columns of ``epochs.csv``, one row per epoch.
-EPOCH_FIELDS = ("epoch", "timesteps", "episodes", *VALIDATION_METRICS, "actor_loss", "critic_loss")
+EPOCH_FIELDS = ("epoch", "timesteps", "episodes", *VALIDATION_METRICS, "actor_loss", "critic_loss", *DIAGNOSTICS)
 #: The actor loss's two terms (CONTHER.train logs them as train/actor_l2 and train/actor_q), per epoch
 #: through SB3's logger only: epochs.csv keeps 0.2.0's columns, which the committed results use.
 ACTOR_TERMS = {"actor_penalty": "train/actor_l2", "actor_q": "train/actor_q"}
@@ -120,7 +125,8 @@ class EpochEvalCallback(BaseCallback):
         with open(self.csv_path, "w", newline="") as file:
             writer = csv.writer(file)
             writer.writerow(EPOCH_FIELDS)
-            writer.writerows([row[key] for key in EPOCH_FIELDS] for row in self.history)
+            # Epochs of a run begun before 0.5.0 have no diagnostics: their cells stay empty (NaN when read).
+            writer.writerows([row.get(key, "") for key in EPOCH_FIELDS] for row in self.history)
 
     def _on_training_start(self) -> None:
         # A budget shorter than what is left of the current epoch writes no epoch at all: say so now.
@@ -245,18 +251,49 @@ class EpochEvalCallback(BaseCallback):
                 losses.append(float(values[key]))
 
     def validate(self) -> dict[str, float]:
-        """Run the validation episodes; return their :data:`VALIDATION_METRICS`."""
+        """
+        Run the validation episodes (deterministic actions); return their :data:`VALIDATION_METRICS` and :data:`DIAGNOSTICS`.
+
+        The diagnostics: ``mean_abs_action`` and ``saturated_share`` (of action components with ``|a| >`` :data:`SATURATED`),
+        both in the actor's [-1, 1] units; ``q_start``, the first critic's value of each episode's first observation and
+        the action taken there (for TQC the mean of its quantiles), against ``start_return``, the discounted return
+        (the algorithm's gamma) the episode then got; ``overestimation`` = ``q_start - start_return``, in units of
+        return; ``final_distance``, the distance from the achieved goal to the (first point of the) desired goal at each
+        episode's last step. An episode cut by its time limit leaves out the return beyond it, which the critic counts:
+        for a policy that stays at its goal that tail is 0, for one that never gets there it is about
+        ``-gamma^T / (1 - gamma)``, so a failing policy's overestimation reads low by up to that much.
+        """
         step_success: list[float] = []
         final_success: list[float] = []
         step_rewards: list[float] = []
+        actions: list[np.ndarray] = []
+        q_start: list[float] = []
+        start_return: list[float] = []
+        final_distance: list[float] = []
+        gamma = float(getattr(self.model, "gamma", 1.0))
+        assert self.eval_env is not None
+        normalize = unwrap_vec_normalize(self.eval_env) if isinstance(self.eval_env, VecEnv) else None
+        # Per env of the validation VecEnv: the critic's value at its episode's start, and its return so far.
+        pending: dict[int, tuple[float, float, float]] = {}  # env -> (q_start, return so far, gamma^t)
 
         def record(local_vars: dict[str, Any], _globals: dict[str, Any]) -> None:
-            step_success.append(float(local_vars["info"].get("is_success", 0.0)))
-            step_rewards.append(float(local_vars["reward"]))
+            env_index, info, reward = local_vars["i"], local_vars["info"], float(local_vars["reward"])
+            step_success.append(float(info.get("is_success", 0.0)))
+            step_rewards.append(reward)
+            action = self._actor_units(local_vars["actions"][env_index])
+            actions.append(action)
+            if env_index not in pending:  # the episode's first step
+                observation = {key: value[env_index : env_index + 1] for key, value in local_vars["observations"].items()}
+                pending[env_index] = (self._critic_value(observation, action), 0.0, 1.0)
+            value, discounted, weight = pending[env_index]
+            pending[env_index] = (value, discounted + weight * reward, weight * gamma)
             if local_vars["done"]:
+                value, discounted, _ = pending.pop(env_index)
+                q_start.append(value)
+                start_return.append(discounted)
                 final_success.append(step_success[-1])
+                final_distance.append(self._goal_distance(info.get("terminal_observation"), normalize))
 
-        assert self.eval_env is not None
         if isinstance(self.eval_env, VecEnv):
             sync_envs_normalization(self.training_env, self.eval_env)  # a no-op unless both normalise
         returns, _ = evaluate_policy(
@@ -269,7 +306,42 @@ class EpochEvalCallback(BaseCallback):
             warn=False,
         )
         measured = (step_success, final_success, step_rewards, returns)
-        return {name: float(np.mean(values)) for name, values in zip(VALIDATION_METRICS, measured, strict=True)}
+        metrics = {name: float(np.mean(values)) for name, values in zip(VALIDATION_METRICS, measured, strict=True)}
+        magnitudes = np.abs(np.stack(actions))
+        overestimation = np.subtract(q_start, start_return)
+        diagnostics = (magnitudes, magnitudes > SATURATED, q_start, start_return, overestimation, final_distance)
+        return metrics | {name: float(np.mean(values)) for name, values in zip(DIAGNOSTICS, diagnostics, strict=True)}
+
+    def _actor_units(self, action: np.ndarray) -> np.ndarray:
+        """An action as the env takes it, in the actor's [-1, 1] (SB3's ``scale_action``, where the space is a box)."""
+        policy = self.model.policy
+        if isinstance(policy.action_space, gym.spaces.Box):
+            return np.asarray(policy.scale_action(np.asarray(action)), dtype=np.float64)
+        return np.asarray(action, dtype=np.float64)
+
+    def _critic_value(self, observation: dict[str, np.ndarray], action: np.ndarray) -> float:
+        """The first critic's value of one observation and one action in [-1, 1] (NaN for a model with no critic)."""
+        critic = getattr(self.model.policy, "critic", None)
+        if critic is None:
+            return float("nan")
+        tensors, _ = self.model.policy.obs_to_tensor(observation)
+        with th.no_grad():
+            values = critic(tensors, th.as_tensor(action[None], dtype=th.float32, device=self.model.device))
+        # TD3 and SAC: a tuple of Q values; TQC: (1, critics, quantiles).
+        first = values[0] if isinstance(values, tuple) else values[:, 0]
+        return float(first.mean())
+
+    @staticmethod
+    def _goal_distance(observation: Any, normalize: VecNormalize | None) -> float:
+        """Metres from the achieved goal to the desired one (its first point, the last step of a window); NaN if unknown."""
+        if not isinstance(observation, dict) or "achieved_goal" not in observation or "desired_goal" not in observation:
+            return float("nan")
+        if normalize is not None:  # the terminal observation comes normalised like the others
+            observation = normalize.unnormalize_obs(observation)
+        achieved = np.asarray(observation["achieved_goal"], dtype=np.float64).reshape(-1)
+        desired = np.asarray(observation["desired_goal"], dtype=np.float64)
+        desired = desired[-1] if desired.ndim > 1 else desired  # a window's last step is the current goal
+        return float(np.linalg.norm(achieved - desired.reshape(-1)[: achieved.size]))
 
     def _end_epoch(self) -> None:
         self.epoch += 1
@@ -293,7 +365,7 @@ class EpochEvalCallback(BaseCallback):
         # after the last one, so the final epoch would otherwise not reach TensorBoard or the CSV.
         self.logger.dump(self.num_timesteps)
         with open(self.csv_path, "a", newline="") as file:
-            csv.writer(file).writerow([row[key] for key in EPOCH_FIELDS])
+            csv.writer(file).writerow([row.get(key, "") for key in EPOCH_FIELDS])
         if self.verbose:
             print(
                 f"epoch {self.epoch:3d}  steps {self.num_timesteps:7d}  success {row['success_rate']:.3f}  "
