@@ -102,7 +102,17 @@ def unexplained(features: np.ndarray, targets: np.ndarray, train: np.ndarray, ep
     """Fit a small MLP on the ``train`` rows; held-out mean squared error over the targets' variance."""
     import torch as th  # only the diagnostic needs torch, not the envs
 
+    threads = th.get_num_threads()
     th.set_num_threads(1)  # a model this small gains nothing from more, and others may be training
+    try:
+        return _fit_and_score(features, targets, train, epochs, seed)
+    finally:
+        th.set_num_threads(threads)  # the caller's setting, whatever runs after (a test suite, a training)
+
+
+def _fit_and_score(features: np.ndarray, targets: np.ndarray, train: np.ndarray, epochs: int, seed: int) -> float:
+    import torch as th
+
     th.manual_seed(seed)
     x_mean, x_std = features[train].mean(0), features[train].std(0) + 1e-8
     y_mean, y_std = targets[train].mean(0), targets[train].std(0) + 1e-12

@@ -60,3 +60,9 @@ UR3Spiral-v0:
 FetchReach-v4:
   <<: *reach
   n_timesteps: 25000  # 10 epochs
+
+# gymnasium-robotics' FetchPush (mujoco < 3.12: make setup-fetch), the same protocol to 400 epochs (1M env
+# steps, RL Zoo's budget for FetchPush). A study adds its own protocol change (studies/fetch_push.yml).
+FetchPush-v4:
+  <<: *reach
+  n_timesteps: 1000000  # 400 epochs

@@ -760,9 +760,9 @@ def test_status_before_any_run_stores_nothing_and_live_beats_keep_the_run(tmp_pa
     storage = study.default_storage(loaded, tmp_path / "runs")
     assert study.status(loaded, storage).splitlines()[0] == "UR3Reach-v0/conther_v1/seed_0: not queued"
     # status stored no settings: the first run's own are taken.
-    # A 1 s beat: a starved machine can hold a process back for a few tenths of a second.
-    queue = study.open_queue(loaded, storage, heartbeat=1.0, grace=2.0)
-    assert (queue.heartbeat, queue.grace) == (1.0, 2.0)
+    # A 2 s beat: lost after 2 s without one, so a starved machine may hold the beating thread back a second.
+    queue = study.open_queue(loaded, storage, heartbeat=2.0, grace=4.0)
+    assert (queue.heartbeat, queue.grace) == (2.0, 4.0)
     study.enqueue(loaded, queue)
     claim = queue.claim("w:1")
     assert claim is not None
@@ -776,7 +776,7 @@ def test_status_before_any_run_stores_nothing_and_live_beats_keep_the_run(tmp_pa
 
     beats = Heartbeat(queue, claim, progress)
     try:
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 6
         while time.monotonic() < deadline:
             assert beats.lost() is None
             time.sleep(0.02)

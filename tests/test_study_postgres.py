@@ -204,7 +204,9 @@ def test_a_worker_cut_off_from_the_database_stops_training_and_writes_nothing(tm
     spec = write_study(tmp_path, "pg_cut", [group], 40)
     runs = tmp_path / "runs"
     loaded = study.Study.load(spec)
-    heartbeat, grace = 1, 10
+    # It gives up grace - heartbeat after its last beat, and may be reaped at grace: the heartbeat is the room
+    # this test has to see it stopped and not yet reaped (4 s, for a loaded machine's SIGTERM and polls).
+    heartbeat, grace = 4, 12
     assert study.enqueue(loaded, study.open_queue(loaded, postgres, heartbeat=heartbeat, grace=grace))
     port = int(postgres.rsplit(":", 1)[1].split("/")[0])
     proxy = CuttableProxy(port)
