@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import pathlib
+import warnings
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -11,7 +12,7 @@ import torch as th
 from gymnasium import spaces
 from sb3_contrib.tqc.policies import TQCPolicy
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.noise import ActionNoise, NormalActionNoise
 from stable_baselines3.common.policies import BasePolicy, ContinuousCritic
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, PyTorchObs, Schedule
@@ -69,6 +70,24 @@ def check_saved_algorithm(data: dict[str, Any], loader: str) -> None:
     )
 
 
+def _warn_if_targets_move_per_step(target_update: str, train_freq: int | tuple[int, str], tau: float) -> None:
+    """Warn once that "episode" targets move per ``train`` call, which a ``train_freq`` in steps makes per N steps."""
+    every, unit = (train_freq, "step") if isinstance(train_freq, int) else (int(train_freq[0]), str(train_freq[1]))
+    if target_update != "episode" or not unit.startswith("step"):
+        return
+    # TD3's rate: tau 0.005 after every second gradient step (policy_delay 2), one gradient step per env step.
+    rate = tau / every / (0.005 / 2)
+    warnings.warn(
+        f"CONTHER(target_update='episode') moves the targets once per train() call, and train_freq={train_freq!r} "
+        f"calls it {'after every env step' if every == 1 else f'every {every} env steps'}: one polyak step of "
+        f"tau={tau} each time, {rate:.0f}x TD3's rate (tau 0.005 every second step). The paper's protocol is "
+        "train_freq=(1, 'episode') with gradient_steps=40 (CONTHER's defaults); for TD3's schedule give "
+        "target_update='delayed'.",
+        UserWarning,
+        stacklevel=3,
+    )
+
+
 class CONTHER(TD3):
     """
     CONTHER: Context-Aware Reinforcement Learning for Robotic Manipulation with Sparse Rewards.
@@ -76,24 +95,41 @@ class CONTHER(TD3):
     TD3 whose actor minimises ``mean(action_l2 * mu(s)^2 - min_j Q_j(s, mu(s)))`` (Algorithm 1), with
     the context window read by ``"ContextTransformerPolicy"`` and goals relabelled by
     ``sb3_conther.ContextHerReplayBuffer``, and whose target networks move as in Algorithm 1: one
-    soft update per ``train`` call (per episode with ``train_freq=(1, "episode")``), after that
-    call's gradient steps. Everything else is TD3's: ``CONTHER(action_l2=0, actor_q="q1",
-    target_update="delayed", tau=0.005)`` trains exactly as ``TD3()``. The arguments not listed are TD3's.
+    soft update after each episode's gradient steps.
+
+    The defaults are the paper's protocol (section IV-B, with the HER baselines' settings where the paper
+    leaves them open): after every episode 40 gradient steps (``train_freq=(1, "episode")``,
+    ``gradient_steps=40``) of batch 256, Adam 1e-3, gamma 0.98 (1 - 1/T for 50-step episodes), tau 0.05
+    once per episode, Gaussian exploration noise 0.2: ``CONTHER("ContextTransformerPolicy", env,
+    replay_buffer_class=ContextHerReplayBuffer)`` trains what ``hyperparams/conther_v1.yml`` trains.
+    With several envs in parallel an "episode" of ``train_freq`` is one episode of any env (SB3 counts
+    them together): each finished episode is followed by ``gradient_steps`` steps and one target update.
+
+    ``CONTHER(action_l2=0, actor_q="q1", target_update="delayed", tau=0.005, gamma=0.99, train_freq=1,
+    gradient_steps=1, exploration_noise=0)`` trains exactly as ``TD3()``, parameter for parameter. The
+    arguments not listed are TD3's.
 
     Paper: https://arxiv.org/abs/2503.15895
 
     :param policy: The policy model to use ("ContextTransformerPolicy", "MultiInputPolicy", ...).
-    :param tau: The soft update coefficient. 0.05 by default: the HER baselines' polyak 0.95, applied once
-        per episode (``target_update="episode"``); TD3's 0.005 is meant for an update after every delayed actor step.
+    :param gamma: The discount factor: 0.98 = 1 - 1/T for the reach task's 50 steps (0.99 for 100-step tasks).
+    :param train_freq: Train after this many env steps, or ``(n, "episode")``; the paper trains after every episode.
+    :param gradient_steps: Gradient steps after each ``train_freq``; the paper's 40.
+    :param tau: The soft update coefficient. 0.05: the HER baselines' polyak 0.95, applied once per episode
+        (``target_update="episode"``); TD3's 0.005 is meant for an update after every delayed actor step.
+    :param exploration_noise: Standard deviation of the Gaussian noise added to every action component (in
+        [-1, 1] units) while collecting, when ``action_noise`` is None (0: none, as TD3's default). An
+        ``action_noise`` given (rl_zoo3's ``noise_type``/``noise_std`` give one) is used instead.
     :param replay_buffer_class: Replay buffer class; ``sb3_conther.ContextHerReplayBuffer`` for windowed observations.
     :param action_l2: alpha, the weight of the action penalty ``mean(mu(s)^2)`` (mean over batch and action
         dimensions). 1.0 as in the HER baselines (``action_l2`` in OpenAI baselines' ``her/experiment/config.py``,
-        applied to actions scaled to [-1, 1], as SB3's actor outputs are); 0 with ``actor_q="q1"`` gives TD3.
+        applied to actions scaled to [-1, 1], as SB3's actor outputs are); 0 with ``actor_q="q1"`` gives TD3's loss.
     :param actor_q: Which critic value the actor maximises: ``"min"`` (the paper: min over all critics) or
         ``"q1"`` (TD3: the first critic only).
-    :param target_update: ``"episode"`` (Algorithm 1: one polyak step of the actor and critic targets
-        after all gradient steps of a ``train`` call) or ``"delayed"`` (TD3: one after every delayed
-        actor update, ``policy_delay``).
+    :param target_update: ``"episode"`` (Algorithm 1: one polyak step of the actor and critic targets after
+        all gradient steps of a ``train`` call, which ``train_freq=(1, "episode")`` makes one per episode; a
+        ``train_freq`` in steps makes it one per that many steps, and is warned about) or ``"delayed"`` (TD3:
+        one after every delayed actor update, ``policy_delay``).
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -112,10 +148,11 @@ class CONTHER(TD3):
         learning_starts: int = 100,
         batch_size: int = 256,
         tau: float = 0.05,
-        gamma: float = 0.99,
-        train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
+        gamma: float = 0.98,
+        train_freq: int | tuple[int, str] = (1, "episode"),
+        gradient_steps: int = 40,
         action_noise: ActionNoise | None = None,
+        exploration_noise: float = 0.2,
         replay_buffer_class: type[ReplayBuffer] | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         optimize_memory_usage: bool = False,
@@ -161,6 +198,15 @@ class CONTHER(TD3):
             device=device,
             _init_setup_model=False,
         )
+        if exploration_noise < 0:
+            raise ValueError(f"exploration_noise is a standard deviation (0 for none), got {exploration_noise!r}.")
+        self.exploration_noise = float(exploration_noise)
+        if self.action_noise is None and self.exploration_noise > 0 and isinstance(self.action_space, spaces.Box):
+            # What rl_zoo3 builds for `noise_type: normal` (hyperparams/*.yml), so that both train alike. No env
+            # (CONTHER.load): the saved model's own noise comes with its data.
+            n_actions = self.action_space.shape[-1]
+            self.action_noise = NormalActionNoise(np.zeros(n_actions), self.exploration_noise * np.ones(n_actions))
+        _warn_if_targets_move_per_step(target_update, train_freq, tau)
         if actor_q not in ACTOR_Q_MODES:
             raise ValueError(f"actor_q must be one of {ACTOR_Q_MODES}, got {actor_q!r}.")
         if target_update not in TARGET_UPDATE_MODES:

@@ -45,6 +45,23 @@ TRAIN: dict[str, Any] = dict(
     replay_buffer_class=ContextHerReplayBuffer,
 )
 STEPS = 300
+#: Every other setting of 0.3.0's CONTHER, named: a change of CONTHER's defaults cannot move the fingerprints.
+CONTHER_0_3_0: dict[str, Any] = dict(
+    learning_rate=1e-3,
+    gamma=0.99,
+    tau=0.05,
+    policy_delay=2,
+    target_policy_noise=0.2,
+    target_noise_clip=0.5,
+    action_l2=1.0,
+    actor_q="min",
+    target_update="episode",
+    exploration_noise=0.0,  # each case gives its action_noise
+)
+#: The same for SB3's TD3 (its defaults, which the fingerprints were recorded with).
+TD3_2_9: dict[str, Any] = dict(
+    learning_rate=1e-3, gamma=0.99, tau=0.005, policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5
+)
 
 
 def _env(task: str, context_len: int | None) -> gym.Env:
@@ -64,7 +81,12 @@ def _noise() -> NormalActionNoise:
 #: name -> how to build the model (every one trains STEPS env steps).
 CASES: dict[str, Callable[[], Any]] = {
     "conther_v1_reach_k3": lambda: CONTHER(
-        "ContextTransformerPolicy", _env("UR3Reach-v0", 3), policy_kwargs=small(), action_noise=_noise(), **TRAIN
+        "ContextTransformerPolicy",
+        _env("UR3Reach-v0", 3),
+        policy_kwargs=small(),
+        action_noise=_noise(),
+        **TRAIN,
+        **CONTHER_0_3_0,
     ),
     "conther_v0_reach_k3": lambda: CONTHER(
         "ContextTransformerPolicy",
@@ -72,19 +94,30 @@ CASES: dict[str, Callable[[], Any]] = {
         policy_kwargs=small(concat_last_step=False),
         action_noise=_noise(),
         **TRAIN,
+        **CONTHER_0_3_0,
     ),
     "conther_window_of_one_reach": lambda: CONTHER(
-        "ContextTransformerPolicy", _env("UR3Reach-v0", None), policy_kwargs=small(), action_noise=_noise(), **TRAIN
+        "ContextTransformerPolicy",
+        _env("UR3Reach-v0", None),
+        policy_kwargs=small(),
+        action_noise=_noise(),
+        **TRAIN,
+        **CONTHER_0_3_0,
     ),
     "td3_context_reach_k3": lambda: TD3(
-        "ContextTransformerPolicy", _env("UR3Reach-v0", 3), policy_kwargs=small(), action_noise=_noise(), **TRAIN
+        "ContextTransformerPolicy", _env("UR3Reach-v0", 3), policy_kwargs=small(), action_noise=_noise(), **TRAIN, **TD3_2_9
     ),
     "sac_context_reach_k3": lambda: SAC("ContextTransformerPolicy", _env("UR3Reach-v0", 3), policy_kwargs=small(), **TRAIN),
     "tqc_context_reach_k3": lambda: TQC(
         "ContextTransformerPolicy", _env("UR3Reach-v0", 3), policy_kwargs=small(n_quantiles=5), **TRAIN
     ),
     "conther_v1_circle_k3": lambda: CONTHER(
-        "ContextTransformerPolicy", _env("UR3Circle-v0", 3), policy_kwargs=small(), action_noise=_noise(), **TRAIN
+        "ContextTransformerPolicy",
+        _env("UR3Circle-v0", 3),
+        policy_kwargs=small(),
+        action_noise=_noise(),
+        **TRAIN,
+        **CONTHER_0_3_0,
     ),
 }
 

@@ -393,3 +393,74 @@ def test_importing_the_package_prints_nothing() -> None:
         [sys.executable, "-c", "import conther_envs, sb3_conther, sb3_conther.zoo"], capture_output=True, text=True, cwd=ROOT
     )
     assert result.returncode == 0 and result.stderr == "" and result.stdout == "", result.stderr
+
+
+def test_conther_with_td3s_settings_named_is_td3_with_its_defaults() -> None:
+    """CONTHER's defaults are the paper's; with TD3's named, it is ``TD3()`` parameter for parameter."""
+    kwargs: dict[str, Any] = dict(replay_buffer_class=HerReplayBuffer, policy_kwargs=dict(net_arch=[32, 32]), **FAST)
+    td3_settings = dict(tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1, exploration_noise=0.0)
+    ours = CONTHER(
+        "MultiInputPolicy", make_env(None), action_l2=0, actor_q="q1", target_update="delayed", **td3_settings, **kwargs
+    )
+    ours.learn(300)
+    theirs = TD3("MultiInputPolicy", make_env(None), **kwargs)
+    theirs.learn(300)
+    assert ours.action_noise is None and ours._n_updates == theirs._n_updates == 250
+    assert_same_parameters(ours, theirs)
+
+
+def test_conthers_defaults_train_what_conther_v1_yml_trains(tmp_path: pathlib.Path) -> None:
+    """CONTHER() with no settings against rl_zoo3's reading of hyperparams/conther_v1.yml: the same parameters."""
+    import argparse
+
+    from sb3_conther.zoo import ContextExperimentManager, register
+
+    def zoo(**hyperparams: Any) -> tuple[BaseAlgorithm, Any]:
+        manager = ContextExperimentManager(
+            argparse.Namespace(), "conther", "UR3Reach-v0", str(tmp_path / "zoo"), n_timesteps=200, seed=0,
+            config=str(ROOT / "hyperparams" / "conther_v1.yml"), device="cpu", verbose=0,
+            hyperparams={"callback": None, **hyperparams},  # the epoch validation changes no parameter
+        )  # fmt: skip
+        setup = manager.setup_experiment()
+        assert setup is not None
+        # A second env as rl_zoo3 builds it (make_vec_env of the YAML's wrapper, seeded), for the defaults' model.
+        return setup[0], manager.create_envs(1, no_log=True)
+
+    register("train")
+    # Every setting, at the YAML's own sizes (built only: a K=6 transformer of [256]*3 heads trains slowly here).
+    zoo_model, env = zoo()
+    ours = CONTHER("ContextTransformerPolicy", env, replay_buffer_class=ContextHerReplayBuffer, seed=0, device="cpu")
+    settings = ("gamma", "tau", "batch_size", "learning_starts", "buffer_size", "gradient_steps", "train_freq")
+    settings += ("action_l2", "actor_q", "target_update", "policy_delay", "target_policy_noise", "target_noise_clip")
+    for name in settings:
+        assert getattr(ours, name) == getattr(zoo_model, name), name
+    assert ours.lr_schedule(1.0) == zoo_model.lr_schedule(1.0) == 1e-3
+    assert type(ours.action_noise) is type(zoo_model.action_noise) and repr(ours.action_noise) == repr(zoo_model.action_noise)
+    assert ours.replay_buffer.n_sampled_goal == zoo_model.replay_buffer.n_sampled_goal == 4
+    assert ours.replay_buffer.goal_selection_strategy == zoo_model.replay_buffer.goal_selection_strategy
+    # The policy's own settings (the window, concat_last_step, heads, transformer sizes), as it saves them.
+    mine, theirs = (model.policy._get_constructor_parameters() for model in (ours, zoo_model))
+    assert mine.pop("lr_schedule")(1.0) == theirs.pop("lr_schedule")(1.0)
+    assert mine == theirs and mine["concat_last_step"] is True and mine["net_arch"] == [256, 256, 256]
+    # Trained side by side on small networks (the same on both sides): parameter for parameter.
+    small = {"policy_kwargs": "dict(d_model=16, n_heads=2, n_layers=1, ff_dim=32, net_arch=[32, 32])"}
+    zoo_model, env = zoo(**small)
+    zoo_model.learn(200)
+    kwargs = dict(policy_kwargs=dict(d_model=16, n_heads=2, n_layers=1, ff_dim=32, net_arch=[32, 32]), seed=0, device="cpu")
+    ours = CONTHER("ContextTransformerPolicy", env, replay_buffer_class=ContextHerReplayBuffer, **kwargs)
+    ours.learn(200)
+    assert ours._n_updates == zoo_model._n_updates == 80  # the episodes ending at steps 150 and 200, 40 each
+    assert_same_parameters(ours, zoo_model)
+
+
+def test_a_train_freq_in_steps_with_per_episode_targets_is_warned_about_with_its_rate() -> None:
+    with pytest.warns(UserWarning, match=r"after every env step: one polyak step of tau=0.05 each time, 20x TD3's rate"):
+        make_model(3, train_freq=1, gradient_steps=1)
+    with pytest.warns(UserWarning, match=r"every 4 env steps: .* 5x TD3's rate"):
+        make_model(3, train_freq=(4, "step"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make_model(3)  # the paper's per-episode schedule
+        make_model(3, train_freq=1, target_update="delayed")  # TD3's
+    with pytest.raises(ValueError, match="exploration_noise is a standard deviation"):
+        make_model(3, exploration_noise=-0.1)

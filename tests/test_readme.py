@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -18,12 +19,28 @@ README = (ROOT / "README.md").read_text()
 
 def test_the_quick_start_runs_as_written(tmp_path: Path) -> None:
     (snippet,) = re.findall(r"```python\n(.*?)```", README, flags=re.DOTALL)
+    # What the CONTHER line trains with, after its save and load: hyperparams/conther_v1.yml's settings.
+    snippet += """
+import json
+names = ("gamma", "tau", "batch_size", "gradient_steps", "action_l2", "actor_q", "target_update", "exploration_noise")
+settings = {name: getattr(conther, name) for name in names}
+settings |= {"train_freq": list(conther.train_freq), "noise": conther.action_noise._sigma.tolist()}
+settings |= {"learning_rate": conther.lr_schedule(1.0), "n_updates": conther._n_updates}
+print("SETTINGS", json.dumps(settings))
+"""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     result = subprocess.run(
         [sys.executable, "-c", snippet], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900
     )
     assert result.returncode == 0, result.stderr[-3000:]
     assert (tmp_path / "conther_reach.zip").is_file()
+    (line,) = [line for line in result.stdout.splitlines() if line.startswith("SETTINGS ")]
+    assert json.loads(line.removeprefix("SETTINGS ")) == {
+        **dict(gamma=0.98, tau=0.05, batch_size=256, gradient_steps=40, action_l2=1.0, actor_q="min"),
+        **dict(target_update="episode", exploration_noise=0.2, train_freq=[1, "episode"], noise=[0.2] * 6),
+        "learning_rate": 1e-3,
+        "n_updates": 4 * 40,  # the episodes ending at steps 150, 200, 250 and 300 (learning_starts 100)
+    }
     action = re.findall(r"\[([^\[\]]*)\]", result.stdout)[-1]  # the last print: one 6-joint action (numpy may wrap it)
     values = [float(v) for v in action.split()]
     assert len(values) == 6 and all(-1.0 <= v <= 1.0 for v in values), action

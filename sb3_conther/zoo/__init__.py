@@ -41,7 +41,7 @@ from sb3_conther.zoo import patches as zoo_patches
 
 CONTEXT_LENS = (2, 4, 6, 8, 10)
 #: CONTHER's own constructor arguments; a YAML run with ``--algo td3`` (or ddpg) leaves them out.
-CONTHER_ONLY_KEYS = ("action_l2", "actor_q", "target_update")
+CONTHER_ONLY_KEYS = ("action_l2", "actor_q", "target_update", "exploration_noise")
 HEAD_ARCHS = {"small": [64, 64, 64], "medium": [128, 128, 128], "big": [256, 256, 256], "verybig": [512, 512, 512]}
 #: The transformer settings the search tunes (policy_kwargs of TransformerTD3Policy).
 TUNED_TRANSFORMER_SETTINGS = ("d_model", "n_heads", "n_layers", "ff_dim", "gated")
