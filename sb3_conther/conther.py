@@ -267,6 +267,8 @@ class CONTHER(TD3):
                 **kwargs,
             )
             model.sb3_conther_version = __version__
+            if data is not None:
+                legacy.settings_not_saved(model, data)
             return model
         except ValueError as error:
             if env is None or "Observation spaces do not match" not in str(error):

@@ -191,11 +191,21 @@ def callback_state(state: dict[str, Any], current: dict[str, Any]) -> dict[str, 
     return {name: state.get(name, value) for name, value in current.items()}
 
 
-def own_goal_strategy(state: dict[str, Any], parse: Any, upstream: Any) -> None:
-    """0.3.0's ContextHerReplayBuffer kept its GoalStrategy in HerReplayBuffer's ``goal_selection_strategy``: split them."""
+def own_goal_strategy(state: dict[str, Any], parse: Any, parent: Any) -> None:
+    """
+    0.3.0's ContextHerReplayBuffer kept its GoalStrategy in HerReplayBuffer's ``goal_selection_strategy``: split them;
+    0.4.0's development versions put FUTURE there for ``next``: what the parent's attribute holds now (``parent``).
+    """
     if "goal_strategy" not in state:
         state["goal_strategy"] = parse(state["goal_selection_strategy"])
-        state["goal_selection_strategy"] = upstream(state["goal_strategy"])
+    state["goal_selection_strategy"] = parent(state["goal_strategy"])
+
+
+def window_space_apart(state: dict[str, Any]) -> None:
+    """Before 0.4.0 ContextHerReplayBuffer overwrote HerReplayBuffer's ``observation_space`` with the windows' space."""
+    if "window_space" not in state:
+        state["window_space"] = state["observation_space"]
+        state["observation_space"] = state.pop("step_space", state["observation_space"])
 
 
 #: 0.3.0's flat modules whose classes older files pickled, and where they live now.
@@ -216,3 +226,12 @@ def alias_moved_modules() -> None:
     the package imports them all)."""
     for old, new in MOVED_MODULES.items():
         sys.modules.setdefault(old, importlib.import_module(new))
+
+
+def settings_not_saved(model: Any, data: dict[str, Any]) -> None:
+    """
+    A CONTHER saved before ``exploration_noise`` existed explored with its saved ``action_noise`` alone: say so,
+    rather than report the constructor's default of 0.2 it never used.
+    """
+    if "exploration_noise" not in data:
+        model.exploration_noise = 0.0

@@ -547,11 +547,13 @@ def test_a_buffer_pickled_with_the_strategy_in_the_parents_attribute_samples_as_
     model, env = fill(3, 2, goal_selection_strategy=strategy, n_sampled_goal=3)
     buffer = model.replay_buffer
     assert buffer.goal_strategy is GoalStrategy.parse(strategy)
-    # SB3's own enum in its own attribute: ``final`` is SB3's, ``next`` is not and never reaches SB3's sampling.
-    upstream = {"next": GoalSelectionStrategy.FUTURE, "final": GoalSelectionStrategy.FINAL}[strategy]
-    assert buffer.goal_selection_strategy is upstream
+    # The parent's attribute names the rule it relabels with: SB3's member for ``final``, ours for ``next``.
+    parent = {"next": GoalStrategy.NEXT, "final": GoalSelectionStrategy.FINAL}[strategy]
+    assert buffer.goal_selection_strategy is parent
     state = buffer.__getstate__()
     state["goal_selection_strategy"] = state.pop("goal_strategy")  # the 0.3.0 layout
+    # 0.3.0's (and 0.4.0's development versions') spaces: the windows in the parent's attribute, the steps beside.
+    state["step_space"], state["observation_space"] = state["observation_space"], state.pop("window_space")
     old = pickle.loads(pickle.dumps(state))
     loaded = ContextHerReplayBuffer.__new__(ContextHerReplayBuffer)
     loaded.__setstate__(old)
@@ -563,3 +565,17 @@ def test_a_buffer_pickled_with_the_strategy_in_the_parents_attribute_samples_as_
     for part in ("obs", "next_obs"):
         for key in expected[part]:
             np.testing.assert_array_equal(got[part][key], expected[part][key])
+
+
+def test_the_parents_attributes_mean_what_sb3_means_by_them() -> None:
+    """observation_space is what the storage holds (one step); the windows are the buffer's window_space."""
+    model, _ = fill(3, 2, goal_selection_strategy="future")
+    buffer = model.replay_buffer
+    assert buffer.window_space == model.observation_space
+    assert buffer.observation_space["observation"].shape == model.observation_space["observation"].shape[1:]
+    assert buffer.observation_space["desired_goal"].shape == model.observation_space["desired_goal"].shape[1:]
+    for key, shape in buffer.obs_shape.items():  # SB3's storage, allocated from its observation_space
+        assert buffer.observations[key].shape[2:] == shape == buffer.observation_space[key].shape
+    assert buffer.goal_selection_strategy is GoalSelectionStrategy.FUTURE and buffer.goal_strategy is GoalStrategy.FUTURE
+    restored = pickle.loads(pickle.dumps(buffer))
+    assert restored.observation_space == buffer.observation_space and restored.window_space == buffer.window_space

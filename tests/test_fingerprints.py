@@ -18,7 +18,12 @@ from tests import fingerprints, machine
 
 DATA = Path(__file__).resolve().parent / "data"
 RECORD = json.loads((DATA / "fingerprints_0.3.0.json").read_text())
-LEGACY = [("conther_0.2.0_reach_k3", CONTHER), ("conther_0.3.0_reach_k3", CONTHER), ("tqc_0.3.0_reach_k3", TQC)]
+LEGACY = [
+    ("conther_0.2.0_reach_k3", CONTHER),
+    ("conther_0.3.0_reach_k3", CONTHER),
+    ("conther_0.4.0_reach_k3", CONTHER),  # saved by 0.4.0.dev0 (36c8a96), before CONTHER's defaults became the paper's
+    ("tqc_0.3.0_reach_k3", TQC),
+]
 
 
 def check_fingerprint(case: str, got: Mapping[str, Any], here: Mapping[str, str]) -> None:
@@ -118,3 +123,15 @@ def test_models_saved_by_older_versions_load_and_act_as_before(name: str, algo: 
         pytest.skip(f"bit for bit only on a recorded machine ({why}); close to 1e-6: checked")
     # Bit for bit what 0.3.0's code does with this file on this machine.
     assert fingerprints._hex(actions) == record["loaded_actions"][name]
+
+
+@pytest.mark.parametrize("name", [name for name, algo in LEGACY if algo is CONTHER])
+def test_models_saved_by_older_versions_keep_the_settings_they_were_trained_with(name: str) -> None:
+    """All three were trained with gamma 0.99 and 10 gradient steps after each episode, not today's defaults."""
+    model = CONTHER.load(DATA / "legacy" / f"{name}.zip", env=ContextWindowWrapper(gym.make("UR3Reach-v0"), 3), device="cpu")
+    assert (model.gamma, model.gradient_steps, model.tau, model.batch_size) == (0.99, 10, 0.05, 32)
+    assert (model.train_freq.frequency, model.train_freq.unit.value) == (1, "episode")
+    assert (model.action_l2, model.actor_q, model.target_update) == (1.0, "min", "episode")
+    # Their exploration was the action noise they were saved with, and nothing more.
+    assert model.exploration_noise == 0.0 and model.action_noise is not None
+    np.testing.assert_array_equal(model.action_noise._sigma, 0.2 * np.ones(6))

@@ -254,10 +254,18 @@ def test_clear_errors(algo: str) -> None:
         make_model(algo, 3, {"share_features_extractor": True})
     with pytest.raises(ValueError, match="use_sde=False"):
         make_model(algo, 3, use_sde=True)
-    with pytest.raises(TypeError, match=r"unknown argument\(s\) \['n_head'\].*d_model"):
+    with pytest.raises(
+        TypeError, match=r"unknown keyword\(s\) in policy_kwargs: 'n_head' \(did you mean 'n_heads', a transformer"
+    ):
         make_model(algo, 3, {"n_head": 4})
     with pytest.raises(ValueError, match="multiple of n_heads"):
         make_model(algo, 3, {"d_model": 16, "n_heads": 3})
+    # A misspelt argument of the upstream policy is named with it, not taken for a transformer setting.
+    upstream = {"conther": "TD3Policy", "td3": "TD3Policy", "sac": "SACPolicy", "tqc": "TQCPolicy"}[algo]
+    with pytest.raises(
+        TypeError, match=rf"'n_critic' \(did you mean 'n_critics', an argument of {upstream}\?\).*{upstream} takes"
+    ):
+        make_model(algo, 3, {"n_critic": 3})
 
 
 @pytest.mark.parametrize("algo", list(ALGOS))

@@ -56,8 +56,17 @@ class GoalStrategy(Enum):
 
 
 def upstream_strategy(strategy: GoalStrategy) -> GoalSelectionStrategy:
-    """SB3's enum member for one of its own strategies; ``next`` is not SB3's, and never reaches its sampling."""
+    """SB3's enum member for one of its own strategies (what HerReplayBuffer's constructor accepts; FUTURE for ``next``)."""
     return GoalSelectionStrategy.__members__.get(strategy.name, GoalSelectionStrategy.FUTURE)
+
+
+def parent_strategy(strategy: GoalStrategy) -> GoalSelectionStrategy | GoalStrategy:
+    """
+    What ``HerReplayBuffer.goal_selection_strategy`` holds: SB3's member for its strategies, ``GoalStrategy.NEXT`` for
+    ``next``, which SB3 has not, so that code inspecting a HER buffer reads the rule it relabels with. ``next`` never
+    reaches SB3's ``_sample_goals`` (which would refuse it).
+    """
+    return strategy if strategy is GoalStrategy.NEXT else upstream_strategy(strategy)
 
 
 def resolve_callable(path: str) -> Callable:
@@ -153,8 +162,11 @@ class ContextHerReplayBuffer(HerReplayBuffer):
             goal_selection_strategy=upstream_strategy(self.goal_strategy),
             copy_info_dict=copy_info_dict,
         )
-        self.observation_space = observation_space
-        self.step_space = step_space
+        # HerReplayBuffer's observation_space stays what its storage holds, one step; the windows the buffer takes
+        # and rebuilds are its own attribute.
+        self.window_space = observation_space
+        if self.goal_strategy is GoalStrategy.NEXT:
+            self.goal_selection_strategy = parent_strategy(self.goal_strategy)  # type: ignore[assignment]
         self.windowed_keys = tuple(k for k in observation_space.spaces if k != "achieved_goal") if self.window_len else ()
         if isinstance(relabel_goal, str):
             resolve_callable(relabel_goal)  # fail now, not at the first gradient step
@@ -405,7 +417,8 @@ class ContextHerReplayBuffer(HerReplayBuffer):
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        legacy.own_goal_strategy(state, GoalStrategy.parse, upstream_strategy)
+        legacy.own_goal_strategy(state, GoalStrategy.parse, parent_strategy)
+        legacy.window_space_apart(state)
         super().__setstate__(state)
 
 

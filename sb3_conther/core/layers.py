@@ -11,7 +11,9 @@ is read from the parameters at each call, so a slice of every parameter
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
+from collections.abc import Collection
 from dataclasses import dataclass
 from typing import Any
 
@@ -59,14 +61,29 @@ class TransformerSettings:
             )
 
     @classmethod
-    def from_kwargs(cls, kwargs: dict[str, Any], what: str) -> TransformerSettings:
-        """The settings named in ``kwargs``, the others at their defaults; a TypeError naming ``what`` for unknown names."""
+    def from_kwargs(
+        cls, kwargs: dict[str, Any], what: str, others: tuple[str, Collection[str]] | None = None
+    ) -> TransformerSettings:
+        """
+        The settings named in ``kwargs``, the others at their defaults. An unknown name is a TypeError naming ``what``
+        and the closest accepted keyword, among these settings and ``others``: (who takes them, their names), the
+        upstream policy's arguments.
+        """
         names = [field.name for field in dataclasses.fields(cls)]
         unknown = sorted(set(kwargs) - set(names))
         if unknown:
+            owner, accepted = others if others is not None else ("", ())
+            candidates = {name: "a transformer setting" for name in names} | {
+                name: f"an argument of {owner}" for name in accepted
+            }
+            hints = []
+            for key in unknown:
+                close = difflib.get_close_matches(key, list(candidates), n=1, cutoff=0.6)
+                hints.append(f"{key!r} (did you mean {close[0]!r}, {candidates[close[0]]}?)" if close else repr(key))
+            upstream = f"; {owner} takes {sorted(accepted)}" if owner else ""
             raise TypeError(
-                f"{what} got unknown argument(s) {unknown}; the transformer settings are {names} "
-                "(sb3_conther.TransformerSettings)."
+                f"{what} got unknown keyword(s) in policy_kwargs: {'; '.join(hints)}. The transformer settings are "
+                f"{names} (sb3_conther.TransformerSettings){upstream}."
             )
         return cls(**kwargs)
 

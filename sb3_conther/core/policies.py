@@ -280,7 +280,11 @@ class ContextPolicyMixin(BasePolicy):
                 "(CONTHER, section II-C); pass share_features_extractor=False."
             )
         legacy.drop_batched_critics(transformer, name)
-        self.settings = TransformerSettings.from_kwargs(transformer, what=name)
+        # The keywords a user may give in policy_kwargs: the upstream policy's and this mixin's, less what the
+        # algorithm itself passes (the spaces, the schedule).
+        given_by_algorithm = {"self", "kwargs", "observation_space", "action_space", "lr_schedule"}
+        keywords = (accepted | set(inspect.signature(ContextPolicyMixin.__init__).parameters)) - given_by_algorithm
+        self.settings = TransformerSettings.from_kwargs(transformer, what=name, others=(upstream.__name__, keywords))
         if optimizer_class is th.optim.Adam and not {"fused", "foreach"} & set(optimizer_kwargs or {}):
             # One fused kernel for all parameters instead of a per-tensor loop: the same update to float rounding.
             optimizer_kwargs = {**(optimizer_kwargs or {}), "fused": True}
