@@ -1,14 +1,15 @@
 # Every target sets up its own virtual environment from nothing (.venv), torch first. From PyPI,
-# `pip install torch==2.13.0` on Linux is the CUDA build (several GB with its CUDA libraries); for the
-# CPU-only build (about 1 GB less to download, no GPU), take it from PyTorch's CPU index:
+# `pip install torch==2.13.0` on Linux is the CUDA build (several GB with its CUDA libraries). A machine
+# without nvidia-smi takes the CPU-only build from PyTorch's CPU index instead, if that index answers within
+# 3 s (tools/torch_index.sh); TORCH_INDEX= forces pip's own index, TORCH_INDEX=URL another:
 #   make setup TORCH_INDEX=https://download.pytorch.org/whl/cpu
-# `make setup` says which build it installed and how much room torch and its libraries take.
+# `make setup` says which build it chose and why, and how much room torch and its libraries take.
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 EXTRAS ?= tests,cluster,docs
 TORCH ?= torch==2.13.0
-TORCH_INDEX ?=
+TORCH_INDEX ?= auto
 
 .PHONY: setup setup-fetch test test-slow lint type docs train reproduce demo compare relabel-fix dynamics-check diagnose bench pictures clean
 
@@ -18,7 +19,7 @@ $(BIN)/.installed: setup.cfg pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q --upgrade "setuptools>=77.0.3"
-	$(BIN)/pip install -q "$(TORCH)" $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
+	index=$$(TORCH_INDEX="$(TORCH_INDEX)" sh tools/torch_index.sh) && $(BIN)/pip install -q "$(TORCH)" $${index:+--index-url "$$index"}
 	$(BIN)/pip install -q -e ".[$(EXTRAS)]"
 	$(BIN)/pip check
 	@$(BIN)/python -c "import torch; print('torch', torch.__version__, 'CUDA ' + torch.version.cuda if torch.version.cuda else 'CPU-only', 'build')"
@@ -68,6 +69,7 @@ reproduce: setup
 demo: setup
 	$(BIN)/python -m sb3_conther record_video --algo conther --env UR3Reach-v0 -f demo -n 150 --seed 0 -o runs/demo --no-render
 	@ls runs/demo/*.mp4
+	@$(BIN)/python demo/goals.py
 
 # The studies behind docs/results.md, each declared once in studies/*.yml; a study resumes where it
 # stopped, and `python -m sb3_conther.study report studies/<name>.yml` redraws its tables from the CSVs.

@@ -2,34 +2,38 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
-
-import conther_envs  # noqa: F401
-from sb3_conther import CONTHER, ContextWindowWrapper
 
 ROOT = Path(__file__).resolve().parent.parent
 RUN = ROOT / "demo" / "conther" / "UR3Reach-v0_1"
+_spec = importlib.util.spec_from_file_location("demo_goals", ROOT / "demo" / "goals.py")
+assert _spec is not None and _spec.loader is not None
+goals = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(goals)  # demo/ is a folder of files, not a package
 
 
 def test_the_demo_model_is_small_and_reaches_goals() -> None:
     path = RUN / "UR3Reach-v0.zip"
     assert path.stat().st_size < 8e6, f"{path} is {path.stat().st_size / 1e6:.1f} MB"
-    env = ContextWindowWrapper(gym.make("UR3Reach-v0"), context_len=6)
-    model = CONTHER.load(path, env=env)
-    reached = []
-    for seed in range(100, 120):  # goals the training never validated on
-        obs, _ = env.reset(seed=seed)
-        for _ in range(50):
-            obs, _, _, _, info = env.step(model.predict(obs, deterministic=True)[0])
-        reached.append(info["is_success"])
+    ends = goals.reached(path)
     # Uniformly random actions end within 0.1 m of none of these 20 goals; the trained policy, of most.
-    assert np.mean(reached) >= 0.6, reached
+    assert len(ends) == 20 and np.mean(ends) >= 0.6, ends
+
+
+def test_make_demo_prints_how_many_goals_the_agent_reached() -> None:
+    result = subprocess.run([sys.executable, str(ROOT / "demo" / "goals.py")], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    (count,) = re.findall(r"^the agent reached (\d+) of 20 goals it never trained on", result.stdout, flags=re.MULTILINE)
+    assert int(count) == sum(goals.reached())  # the same episodes, deterministic
+    recipe = (ROOT / "Makefile").read_text().split("\ndemo: setup\n", 1)[1].split("\n\n", 1)[0]
+    assert "demo/goals.py" in recipe
 
 
 def test_make_demos_command_writes_a_video(tmp_path: Path) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -13,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
+ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 #: A tiny budget of the real protocol: 4 epochs of 2 training episodes (50 steps each, 40 gradient
 #: steps after each), 1 validation episode per epoch.
@@ -228,3 +231,65 @@ def test_an_env_that_has_rendered_is_checkpointed_without_its_opengl_context() -
         pytest.skip(f"No OpenGL backend for offscreen rendering: {result.stderr[-300:]}")
     assert result.returncode == 0, result.stderr[-3000:]
     assert result.stdout.count("rendered after loading") == 2
+
+
+def test_ctrl_c_says_where_the_run_stopped_and_the_same_command_continues_it(tmp_path: Path) -> None:
+    """``make train``'s command, Ctrl-C'd after its first epoch: exit 130, no traceback, the epoch and the command."""
+    out = tmp_path / "main"
+    # conther_v1.yml with small networks and 4 gradient steps an episode: 8 epochs take seconds, not minutes.
+    with open(ROOT / "hyperparams" / "conther_v1.yml") as file:
+        settings = yaml.load(file, Loader=yaml.UnsafeLoader)  # its anchors
+    small = "dict(concat_last_step=True, d_model=16, n_heads=2, ff_dim=32, net_arch=[32, 32])"
+    settings = {"UR3Reach-v0": {**settings["UR3Reach-v0"], "policy_kwargs": small, "gradient_steps": 4}}
+    (tmp_path / "hyperparams").mkdir()
+    (tmp_path / "hyperparams" / "conther_v1.yml").write_text(yaml.safe_dump(settings))
+    command = [*COMPARE[:-2], "--threads", "1", "--progress", "--stop-when-solved", "3", "--out", str(out)]
+    command += ["--hyperparams", str(tmp_path / "hyperparams")]
+    command[command.index("--epochs") + 1] = "8"  # room: a fast machine must not finish before the interrupt
+    pipes = dict(stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(command, env=ENV, start_new_session=True, **pipes)  # type: ignore[call-overload]
+    checkpoint = out / "UR3Reach-v0" / "conther_v1" / "seed_3" / "checkpoints" / "epoch_0001"
+    deadline = time.monotonic() + 600
+    while not checkpoint.is_dir():
+        assert process.poll() is None, process.communicate()
+        assert time.monotonic() < deadline, "no checkpoint within 10 minutes"
+        time.sleep(0.05)
+    os.killpg(process.pid, signal.SIGINT)  # what a terminal's Ctrl-C does: the whole foreground group
+    stdout, stderr = process.communicate(timeout=120)
+    said = stdout + stderr
+    assert process.returncode == 130, said[-3000:]
+    assert "Traceback" not in said and "KeyboardInterrupt" not in said, said[-3000:]
+    assert ": trained" not in said  # the untruth it used to tell
+    # What a newcomer reads: one line for the run, one for the hyperparameters, epoch lines within 80 columns.
+    assert "1 run of 8 epochs (800 steps) on UR3Reach-v0" in stdout and "Default hyperparameters" not in said
+    assert re.search(r"^\d+ hyperparameters for UR3Reach-v0 \(all in the run's config.yml\)$", stdout, flags=re.MULTILINE)
+    epoch_lines = [line for line in stdout.splitlines() if line.startswith("epoch ")]
+    assert epoch_lines and all(len(line) <= 80 for line in epoch_lines), epoch_lines
+    (reached,) = re.findall(r"interrupted: conther_v1 seed 3 at epoch (\d) of 8", stdout)
+    assert 1 <= int(reached) < 8
+    assert f"continues from there: python -m sb3_conther.compare {' '.join(command[3:])}" in stdout
+    # The same command continues from the epoch it reached.
+    again = subprocess.run(command, env=ENV, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-2000:]
+    resumed = re.findall(r"resuming from the end of epoch (\d+) \((\d+) steps\)", again.stdout + again.stderr)
+    assert resumed and int(resumed[0][0]) >= int(reached) and int(resumed[0][1]) == 100 * int(resumed[0][0])
+    assert len(epochs_csv(out)) == 8 or "solved" in again.stdout
+
+
+def test_a_resumed_runs_progress_bar_starts_at_the_steps_it_has_done() -> None:
+    import gymnasium as gym
+
+    import conther_envs  # noqa: F401
+    from sb3_conther import CONTHER, ContextHerReplayBuffer, ContextWindowWrapper
+    from sb3_conther.protocol.callbacks import ResumedProgressBar
+
+    env = ContextWindowWrapper(gym.make("UR3Reach-v0"), 1)
+    model = CONTHER("ContextTransformerPolicy", env, replay_buffer_class=ContextHerReplayBuffer, buffer_size=100)
+    bar = ResumedProgressBar()
+    bar.init_callback(model)
+    model.num_timesteps = 12_500  # as a run resumed from its fifth epoch's checkpoint has it
+    bar.on_training_start({"total_timesteps": 62_500}, {})
+    try:
+        assert (bar.pbar.n, bar.pbar.total) == (12_500, 62_500)
+    finally:
+        bar.pbar.close()

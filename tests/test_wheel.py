@@ -32,8 +32,11 @@ def test_the_wheel_installed_alone_trains_from_another_folder(tmp_path: Path) ->
             shutil.copy2(ROOT / name, source / name, follow_symlinks=False)
     built = tmp_path / "dist"
     # The build backend of this venv (setuptools): nothing is fetched to build.
-    wheel_command = [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", str(source)]
-    run([*wheel_command, "-w", str(built)], source, env)
+    wheel_command = [sys.executable, "-m", "pip", "wheel", "-v", "--no-deps", "--no-build-isolation", str(source)]
+    said = run([*wheel_command, "-w", str(built)], source, env)
+    # setuptools' build output, in full (-v): no deprecation or configuration warning (data folders are packages).
+    warned = [line for line in said.splitlines() if "Warning" in line or "warnings.warn" in line or "check.warn" in line]
+    assert not warned, "\n".join(warned)
     (wheel,) = built.glob("sb3_conther-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     for shipped in (

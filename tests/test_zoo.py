@@ -287,9 +287,21 @@ def test_conf_names_a_shipped_file_unless_one_is_here(tmp_path: Path, monkeypatc
     (tmp_path / "conther_v1.yml").write_text("UR3Reach-v0: {}\n")
     assert packaged_config("conther_v1", "conther") == "conther_v1.yml"  # a file here comes first
     assert packaged_config("conther_v1.yml", "conther") == "conther_v1.yml"
+    (tmp_path / "my_module.py").write_text("hyperparams = {}\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
     assert packaged_config("my_module", "td3") == "my_module"  # a Python module name, as rl_zoo3 takes it
     with pytest.raises(SystemExit, match=r"-conf conther_v9.yml: no such file here.*'conther_v1'"):
         packaged_config("conther_v9.yml", "conther")
+    with pytest.raises(SystemExit, match=r"-conf conther_v9: no such file here.*'conther_v1'"):
+        packaged_config("conther_v9", "conther")  # neither a file nor a module: no ModuleNotFoundError from rl_zoo3
+
+
+def test_a_conf_typo_on_the_command_line_is_one_line_with_the_shipped_names(tmp_path: Path) -> None:
+    command = [sys.executable, "-m", "sb3_conther", "train", "--algo", "conther", "--env", "UR3Reach-v0"]
+    result = subprocess.run([*command, "-conf", "does_not_exist"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    (line,) = [line for line in result.stderr.splitlines() if "does_not_exist" in line]
+    assert line.startswith("-conf does_not_exist: no such file here") and "'conther_v1'" in line and "'td3_her'" in line
 
 
 def test_compare_hands_env_kwargs_to_rl_zoo3_as_written_and_refuses_bad_items(tmp_path: Path, capsys) -> None:

@@ -18,6 +18,8 @@ import sb3_conther
 
 project = "sb3-conther"
 author = "sb3-conther contributors"
+# The footer's "© Copyright ...": the year the project began, and who wrote it.
+project_copyright = f"2026, {author}"
 release = sb3_conther.__version__
 version = ".".join(release.split(".")[:2])
 

@@ -19,6 +19,9 @@ import argparse
 import ast
 import functools
 import os
+import shlex
+import sys
+import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -87,6 +90,38 @@ def write_report(study: studies.Study, out: Path, last: int) -> tuple[Path, Path
     return path, reports.plot_curves(study, curves, title, figure, panels=reports.PAPER_PANELS, x="epoch"), table, curves
 
 
+def _train(study: studies.Study, cells: list[studies.Cell], args: argparse.Namespace) -> None:
+    """
+    Train the runs, ``--jobs`` at a time. Ctrl-C stops them all (each at its last epoch checkpoint), says where each
+    stopped and that the same command continues, and exits with 130, as a shell does for an interrupted command.
+    """
+    interrupted = threading.Event()
+    train = functools.partial(
+        studies.run_cell,
+        study,
+        runs=args.out.parent,
+        threads=args.threads,
+        progress=args.progress,
+        say=functools.partial(print, flush=True),
+        should_stop=lambda: "interrupted" if interrupted.is_set() else None,
+    )
+    pool = ThreadPoolExecutor(max_workers=max(1, args.jobs))
+    try:
+        for future in [pool.submit(train, cell) for cell in cells]:
+            future.result()
+    except (KeyboardInterrupt, runner.RunStopped):
+        interrupted.set()  # each run's wait stops its training process within half a second
+        pool.shutdown(wait=True, cancel_futures=True)
+        for cell in cells:
+            folder = study.run_folder(args.out.parent, cell)
+            if not runner.finished(folder, cell.epochs, study.stop_when_solved):
+                print(f"interrupted: {cell.variant} seed {cell.seed} at epoch {studies.epochs_done(folder)} of {cell.epochs}")
+        again = "the same make command" if "MAKELEVEL" in os.environ else "the same command"
+        print(f"{again} continues from there: {shlex.join(['python', '-m', 'sb3_conther.compare', *args.command_line])}")
+        raise SystemExit(130) from None
+    pool.shutdown()
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="UR3Reach-v0")
@@ -137,6 +172,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "offscreen) in <out>/videos/<variant>_seed_<s>/",
     )
     args = parser.parse_args(argv)
+    args.command_line = list(sys.argv[1:] if argv is None else argv)
     if args.video is not None and args.video < 1:
         parser.error(f"--video needs a number of steps >= 1, got {args.video}")
     results = args.report or args.export or args.out / "results"
@@ -159,16 +195,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.progress and len(cells) > 1:
         parser.error("--progress shows one run in the foreground; give one variant and one seed.")
     steps = cells[0].epochs * args.episodes_per_epoch * runner.episode_steps(args.env)
-    print(f"{len(cells)} runs of {cells[0].epochs} epochs ({steps:,} steps each) on {args.env}, {args.jobs} at a time")
+    if len(cells) == 1:
+        print(f"1 run of {cells[0].epochs} epochs ({steps:,} steps) on {args.env}")
+    else:
+        at_once = min(max(1, args.jobs), len(cells))
+        print(f"{len(cells)} runs of {cells[0].epochs} epochs ({steps:,} steps each) on {args.env}, {at_once} at a time")
     args.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     if not args.no_train:
-        say = functools.partial(print, flush=True)
-        train = functools.partial(
-            studies.run_cell, study, runs=args.out.parent, threads=args.threads, progress=args.progress, say=say
-        )
-        with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-            list(pool.map(train, cells))
+        _train(study, cells, args)
     if args.video is not None:
         for cell in cells:
             folder = study.run_folder(args.out.parent, cell)

@@ -166,6 +166,10 @@ class Run:
             returncode = _wait(subprocess.Popen(self.zoo_command(folder), env=env, stdout=log, stderr=stderr), should_stop)
         if returncode != 0:
             raise RuntimeError(f"{name} failed (exit {returncode}); see {folder / 'train.log'}")
+        if not finished(folder, self.epochs, self.stop_when_solved):  # ended early from outside (rl_zoo3 exits 0)
+            found = find_epochs(folder)
+            done = len(read_epochs(found).get("epoch", [])) if found is not None else 0
+            return f"{name}: stopped at epoch {done} of {self.epochs}"
         return f"{name}: trained"
 
     def record_video(self, folder: Path, steps: int, videos: Path) -> Path:

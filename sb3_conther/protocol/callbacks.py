@@ -11,10 +11,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch as th
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, ProgressBarCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecNormalize, sync_envs_normalization, unwrap_vec_normalize
+from tqdm.rich import tqdm
 
 from sb3_conther import legacy
 from sb3_conther.core.buffers import check_replay_buffer
@@ -368,9 +369,9 @@ class EpochEvalCallback(BaseCallback):
             csv.writer(file).writerow([row.get(key, "") for key in EPOCH_FIELDS])
         if self.verbose:
             print(
-                f"epoch {self.epoch:3d}  steps {self.num_timesteps:7d}  success {row['success_rate']:.3f}  "
-                f"final {row['final_success_rate']:.2f}  reward {row['mean_reward']:+.3f}  "
-                f"actor {row['actor_loss']:+.3f}  critic {row['critic_loss']:.4f}",
+                # Within 80 columns for the paper's budgets (the mean reward and the diagnostics are in epochs.csv).
+                f"epoch {self.epoch:3d}  {self.num_timesteps:,} steps  success {row['success_rate']:.3f}  "
+                f"final {row['final_success_rate']:.2f}  actor {row['actor_loss']:+.2f}  critic {row['critic_loss']:.3f}",
                 flush=True,
             )
         streak = self.stop_when_solved
@@ -390,3 +391,15 @@ class EpochEvalCallback(BaseCallback):
                     "picklable (no open files, locks or GL contexts kept between steps) to have them.",
                     stacklevel=2,
                 )
+
+
+class ResumedProgressBar(ProgressBarCallback):
+    """
+    SB3's progress bar over the whole budget: a run resumed from an epoch checkpoint starts at the steps it has done
+    (12,500 of 62,500), where SB3's counts only what is left (0 of 50,000). Put it after the ``EpochEvalCallback``
+    that resumes the run, as rl_zoo3 does with its progress bar.
+    """
+
+    def _on_training_start(self) -> None:
+        total = int(self.locals["total_timesteps"])
+        self.pbar = tqdm(total=total, initial=min(self.model.num_timesteps, total))

@@ -12,9 +12,13 @@ YAML files name sb3_conther's classes by dotted path, which rl_zoo3 resolves; th
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import importlib.util
+import io
 import os
 import runpy
+import signal
 import sys
 import threading
 import time
@@ -29,6 +33,7 @@ from rl_zoo3 import exp_manager
 from rl_zoo3.exp_manager import ExperimentManager
 from rl_zoo3.utils import ALGOS, get_class_by_name, get_wrapper_class
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import ProgressBarCallback
 
 import sb3_conther
 from sb3_conther.conther import CONTHER
@@ -36,7 +41,7 @@ from sb3_conther.core.buffers import ContextHerReplayBuffer, check_replay_buffer
 from sb3_conther.core.policies import POLICY_ALIAS
 from sb3_conther.core.wrappers import window_len_of
 from sb3_conther.data import HYPERPARAMS
-from sb3_conther.protocol.callbacks import EpochEvalCallback
+from sb3_conther.protocol.callbacks import EpochEvalCallback, ResumedProgressBar
 from sb3_conther.zoo import patches as zoo_patches
 
 CONTEXT_LENS = (2, 4, 6, 8, 10)
@@ -156,7 +161,8 @@ def packaged_config(config: str, algo: str) -> str:
     rl_zoo3's ``-conf`` value, understanding the names of the YAML files shipped in :data:`sb3_conther.data.HYPERPARAMS`.
 
     An existing file or a Python module name is taken as it is; a bare ``name`` is ``name.yml`` here if there is one,
-    else (like a bare ``name.yml`` that is no file here) the package's ``name.yml``. rl_zoo3's default,
+    else (like a bare ``name.yml`` that is no file here) the package's ``name.yml``; a bare name that is none of these
+    and no importable module is refused in one line that lists the shipped names. rl_zoo3's default,
     ``<rl_zoo3>/hyperparams/<algo>.yml``, becomes the package's ``conther_v1.yml`` for ``--algo conther``.
     """
     path = Path(config)
@@ -171,10 +177,15 @@ def packaged_config(config: str, algo: str) -> str:
         shipped = HYPERPARAMS / f"{path.stem}.yml"
         if shipped.is_file():
             return str(shipped)
-        if path.suffix:
+        # rl_zoo3 imports any other -conf value as a Python module: a bare name that is none is a typo, said in one line.
+        if path.suffix or importlib.util.find_spec(config) is None:
             names = sorted(p.stem for p in HYPERPARAMS.glob("*.yml"))
             raise SystemExit(f"-conf {config}: no such file here, and the package ships none by that name; its files: {names}")
     return config
+
+
+#: The line before which rl_zoo3's ``read_hyperparameters`` prints the whole set (exp_manager.py, 2.9.2).
+_HYPERPARAMETER_DUMP = "Default hyperparameters for environment"
 
 
 class ContextExperimentManager(ExperimentManager):
@@ -204,7 +215,15 @@ class ContextExperimentManager(ExperimentManager):
     def read_hyperparameters(self) -> tuple[dict[str, Any], dict[str, Any]]:
         self.config = packaged_config(self.config, self.algo)
         self._trial_nested = {}
-        hyperparams, saved = super().read_hyperparameters()
+        # rl_zoo3 pretty-prints every hyperparameter at each start (30 lines and more); they all go to the run's
+        # config.yml anyway: one line here instead, and rl_zoo3's other lines as they were.
+        printed = io.StringIO()
+        try:
+            with contextlib.redirect_stdout(printed):
+                hyperparams, saved = super().read_hyperparameters()
+        finally:
+            sys.stdout.write(printed.getvalue().split(_HYPERPARAMETER_DUMP)[0])
+        print(f"{len(saved)} hyperparameters for {self.env_name.gym_id} (all in the run's config.yml)", flush=True)
         # rl_zoo3 merges a reloaded trial with dict.update (exp_manager.py:362): the trial's policy_kwargs
         # would replace the YAML's whole, concat_last_step included. Merge them one level down instead,
         # unless --hyperparams set the key (the command line wins, as in rl_zoo3).
@@ -261,6 +280,11 @@ class ContextExperimentManager(ExperimentManager):
                 callback.checkpoint_dir = os.path.join(self.log_path, f"{self.env_name}_seed{self.seed}.checkpoints")
             callback.remove_checkpoints_after_save = True  # rl_zoo3's train saves the model after learn: see below
         super().learn(model)
+
+    def create_callbacks(self) -> None:
+        super().create_callbacks()
+        # rl_zoo3's progress bar (--progress) counts what is left; ours the whole budget, from a resumed run's steps.
+        self.callbacks = [ResumedProgressBar() if type(item) is ProgressBarCallback else item for item in self.callbacks]
 
     def save_trained_model(self, model: BaseAlgorithm) -> None:
         # A whole run's checkpoints go only once its model is on disk: killed before that, it resumes from them.
@@ -328,11 +352,15 @@ def exit_with_parent() -> None:
     Exit as soon as the process whose pid is in ``SB3_CONTHER_PARENT_PID`` (a comparison or a study worker) has died.
 
     Otherwise a killed worker would leave its run training while the queue hands the same run to another
-    worker, two processes writing one run folder. Without that variable this does nothing.
+    worker, two processes writing one run folder. Such a run ignores Ctrl-C (SIGINT): its parent stops it.
+    Without that variable this does nothing.
     """
     parent = os.environ.pop("SB3_CONTHER_PARENT_PID", None)  # popped: this process's own children are not watched
     if not parent:
         return
+    # A terminal's Ctrl-C reaches the whole process group; the parent stops this run itself (SIGTERM) and says
+    # where it stopped. Left to rl_zoo3, Ctrl-C would end the training quietly and save the model as if finished.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     def watch() -> None:
         while os.getppid() == int(parent):
