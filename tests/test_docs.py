@@ -24,7 +24,8 @@ def test_api_docs_build_without_warnings(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
 
     index = (tmp_path / "index.html").read_text(encoding="utf-8")
-    assert "&#169; Copyright 2026, sb3-conther contributors." in index or "© Copyright 2026, sb3-conther contributors." in index
+    footer = "Copyright 2026, sb3-conther contributors."
+    assert f"&#169; {footer}" in index or f"© {footer}" in index
     algorithm = (tmp_path / "algorithm.html").read_text(encoding="utf-8")
     assert 'id="sb3_conther.conther.CONTHER"' in algorithm
     assert "target_update" in algorithm
