@@ -72,7 +72,10 @@ def check_saved_algorithm(data: dict[str, Any], loader: str) -> None:
 
 def _warn_if_targets_move_per_step(target_update: str, train_freq: int | tuple[int, str], tau: float) -> None:
     """Warn once that "episode" targets move per ``train`` call, which a ``train_freq`` in steps makes per N steps."""
-    every, unit = (train_freq, "step") if isinstance(train_freq, int) else (int(train_freq[0]), str(train_freq[1]))
+    if isinstance(train_freq, int):
+        every, unit = train_freq, "step"
+    else:  # (n, "step"), or SB3's TrainFrequencyUnit
+        every, unit = int(train_freq[0]), str(getattr(train_freq[1], "value", train_freq[1]))
     if target_update != "episode" or not unit.startswith("step"):
         return
     # TD3's rate: tau 0.005 after every second gradient step (policy_delay 2), one gradient step per env step.
@@ -80,7 +83,7 @@ def _warn_if_targets_move_per_step(target_update: str, train_freq: int | tuple[i
     warnings.warn(
         f"CONTHER(target_update='episode') moves the targets once per train() call, and train_freq={train_freq!r} "
         f"calls it {'after every env step' if every == 1 else f'every {every} env steps'}: one polyak step of "
-        f"tau={tau} each time, {rate:.0f}x TD3's rate (tau 0.005 every second step). The paper's protocol is "
+        f"tau={tau} each time, {rate:.2g}x TD3's rate (tau 0.005 every second step). The paper's protocol is "
         "train_freq=(1, 'episode') with gradient_steps=40 (CONTHER's defaults); for TD3's schedule give "
         "target_update='delayed'.",
         UserWarning,

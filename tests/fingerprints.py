@@ -173,6 +173,25 @@ def _fingerprint(name: str, models: Path | None) -> dict[str, Any]:
     }
 
 
+#: Models saved by earlier versions, with the actions they gave at their save (tests/data/legacy).
+LEGACY = {"conther_0.2.0_reach_k3": CONTHER, "conther_0.3.0_reach_k3": CONTHER, "conther_0.4.0_reach_k3": CONTHER}
+LEGACY |= {"tqc_0.3.0_reach_k3": TQC}
+
+
+def legacy_actions(name: str) -> np.ndarray:
+    """What the code that runs does with legacy model ``name`` on its saved observations (deterministic actions)."""
+    folder = Path(__file__).resolve().parent / "data" / "legacy"
+    saved = np.load(folder / f"{name}.npz")
+    obs = {key.removeprefix("obs_"): saved[key] for key in saved.files if key.startswith("obs_")}
+    model = LEGACY[name].load(folder / f"{name}.zip", env=_env("UR3Reach-v0", 3), device="cpu")
+    return model.predict(obs, deterministic=True)[0]
+
+
+def loaded_actions() -> dict[str, str]:
+    """The hashes of :func:`legacy_actions` for every legacy model: a record's ``loaded_actions``."""
+    return {name: _hex(legacy_actions(name)) for name in LEGACY}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--write", type=Path, required=True, help="the JSON file to add this machine's record to")
@@ -188,7 +207,8 @@ def main() -> None:
     others = [record for record in file["machines"] if machine.differences(record["machine"], here)]
     cases = {name: fingerprint(name, args.models) for name in args.cases}
     written_by = f"tests/fingerprints.py, {datetime.date.today().isoformat()}"
-    file["machines"] = [{"machine": here, "written_by": written_by, "cases": cases}, *others]
+    record = {"machine": here, "written_by": written_by, "cases": cases, "loaded_actions": loaded_actions()}
+    file["machines"] = [record, *others]
     args.write.write_text(json.dumps(file, indent=1) + "\n")
     print(f"wrote {len(cases)} fingerprints of {here['cpu']} to {args.write}; it holds {len(file['machines'])} machines")
 

@@ -259,3 +259,14 @@ def test_an_actor_at_its_tanh_bounds_is_all_saturated() -> None:
         last.bias.fill_(0.5)  # tanh(0.5) = 0.46: none saturated
     measured = callback.validate()
     assert measured["saturated_share"] == 0.0 and measured["mean_abs_action"] == pytest.approx(np.tanh(0.5))
+
+
+def test_an_env_without_goals_validates_with_the_critic_and_no_distance() -> None:
+    from stable_baselines3 import TD3
+
+    model = TD3("MlpPolicy", gym.make("Pendulum-v1"), learning_starts=50, policy_kwargs=dict(net_arch=[16]), seed=0)
+    evaluation = DummyVecEnv([lambda: Monitor(gym.make("Pendulum-v1"))])  # no is_success for the built one to record
+    callback = EpochEvalCallback(episodes_per_epoch=1, n_eval_episodes=1, eval_env=evaluation, verbose=0)
+    model.learn(200, callback=callback)
+    (row,) = callback.history
+    assert np.isfinite(row["q_start"]) and np.isfinite(row["mean_abs_action"]) and np.isnan(row["final_distance"])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -14,9 +15,12 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import conther_envs
 from conther_envs import UR3_JOINT_ACCELERATION
 from sb3_conther import ContextWindowWrapper
+from tests import machine
 
 IDS = [task[0] for task in conther_envs.TASKS]
 DATA = Path(__file__).parent / "data"
+#: The machines the fingerprints were recorded on, each named by what decides its rounding (tests/machine.py).
+FINGERPRINT_MACHINES = json.loads((DATA / "fingerprints_0.3.0.json").read_text())["machines"]
 #: Largest amount (rad/s) by which the velocity servo's joint speeds were seen to change faster than
 #: the ramp they follow (0.0064 at 5 rad/s^2: inertial coupling between joints that accelerate
 #: together), with margin. The commanded speeds themselves obey the bound to rounding.
@@ -67,7 +71,13 @@ def test_ideal_servo_is_0_1_0_exactly(env_id: str) -> None:
     for action in recorded[f"{name}_actions"]:
         env.step(action)
         qpos.append(env.qpos)
-    np.testing.assert_array_equal(np.array(qpos), recorded[f"{name}_qpos"])
+    # Bit for bit where the machine is one the fingerprints were recorded on (checked there); elsewhere another
+    # CPU may round MuJoCo's steps differently, and the same motion holds to far below a micrometre.
+    record, _ = machine.bit_for_bit_with(FINGERPRINT_MACHINES, machine.identity())
+    if record is not None:
+        np.testing.assert_array_equal(np.array(qpos), recorded[f"{name}_qpos"])
+    else:
+        np.testing.assert_allclose(np.array(qpos), recorded[f"{name}_qpos"], rtol=0, atol=1e-9)
     # and the default dynamics differ from it
     env = gym.make(env_id).unwrapped
     env.reset(seed=7)

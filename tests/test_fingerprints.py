@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -10,7 +11,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-from sb3_contrib import TQC
 
 import conther_envs  # noqa: F401
 from sb3_conther import CONTHER, ContextWindowWrapper
@@ -18,12 +18,7 @@ from tests import fingerprints, machine
 
 DATA = Path(__file__).resolve().parent / "data"
 RECORD = json.loads((DATA / "fingerprints_0.3.0.json").read_text())
-LEGACY = [
-    ("conther_0.2.0_reach_k3", CONTHER),
-    ("conther_0.3.0_reach_k3", CONTHER),
-    ("conther_0.4.0_reach_k3", CONTHER),  # saved by 0.4.0.dev0 (36c8a96), before CONTHER's defaults became the paper's
-    ("tqc_0.3.0_reach_k3", TQC),
-]
+LEGACY = list(fingerprints.LEGACY.items())
 
 
 def check_fingerprint(case: str, got: Mapping[str, Any], here: Mapping[str, str]) -> None:
@@ -67,9 +62,10 @@ def test_another_cpu_of_the_same_capability_checks_to_tolerance_and_says_which_i
 ) -> None:
     """The failure this guards against: an AVX2 CPU of another make rounds SAC's step differently (1.2e-7)."""
     recorded = RECORD["machines"][0]["machine"]
-    other = {**recorded, "cpu": "GenuineIntel family 6 model 85 stepping 7: Intel Xeon"}
+    other = {**recorded, "cpu": "an AVX2 CPU of another make"}  # differs from the recorded one, whatever that is
     perturbed = {**sac_fingerprint, "parameters": {key: "0" * 64 for key in sac_fingerprint["parameters"]}}
-    with pytest.raises(pytest.skip.Exception, match=r"cpu: 'GenuineIntel family 6 .*' here, 'AuthenticAMD .*' recorded"):
+    expected_reason = rf"cpu: 'an AVX2 CPU of another make' here, {re.escape(repr(recorded['cpu']))} recorded"
+    with pytest.raises(pytest.skip.Exception, match=expected_reason):
         check_fingerprint("sac_context_reach_k3", perturbed, other)
     # The tolerance still bites: a model off by more than float rounding fails on any machine.
     wrong = {**sac_fingerprint, "actions": (np.asarray(sac_fingerprint["actions"]) + 1e-3).tolist()}
@@ -112,9 +108,7 @@ def test_identity_names_what_decides_rounding() -> None:
 @pytest.mark.parametrize(("name", "algo"), LEGACY)
 def test_models_saved_by_older_versions_load_and_act_as_before(name: str, algo: type) -> None:
     saved = np.load(DATA / "legacy" / f"{name}.npz")
-    obs = {key.removeprefix("obs_"): saved[key] for key in saved.files if key.startswith("obs_")}
-    model = algo.load(DATA / "legacy" / f"{name}.zip", env=ContextWindowWrapper(gym.make("UR3Reach-v0"), 3), device="cpu")
-    actions, _ = model.predict(obs, deterministic=True)
+    actions = fingerprints.legacy_actions(name)
     # The actions saved beside the model, to float rounding: 0.3.0 reordered float operations in the encoder,
     # so 0.2.0's models act the same to 6e-8; other CPUs round differently.
     np.testing.assert_allclose(actions, saved["actions"], atol=1e-6)

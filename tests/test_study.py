@@ -823,3 +823,51 @@ def test_a_queue_made_before_beats_carried_epochs_gains_the_column_and_keeps_its
     assert claim is not None and claim.key == "UR3Reach-v0/conther_v1/seed_1" and queue.beat(claim, 2)
     assert queue.rows()[claim.key]["epochs"] == 2
     assert study.open_queue(loaded, storage).rows()[claim.key]["epochs"] == 2  # opened again: nothing added twice
+
+
+def _write_run(folder: Path, seed: int, epochs: int, diagnostics: bool, versions: dict[str, str] | None = None) -> None:
+    """A finished run's CSV (success rising 0.1 an epoch) and JSON, with or without the diagnostics columns."""
+    from sb3_conther.protocol.callbacks import DIAGNOSTICS, EPOCH_FIELDS
+
+    folder.mkdir(parents=True, exist_ok=True)
+    fields = EPOCH_FIELDS if diagnostics else [key for key in EPOCH_FIELDS if key not in DIAGNOSTICS]
+    with open(folder / f"seed_{seed}.csv", "w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(fields)
+        for epoch in range(1, epochs + 1):
+            values = {"epoch": epoch, "timesteps": 100 * epoch, "episodes": 2 * epoch, "success_rate": 0.1 * epoch}
+            values |= {"final_success_rate": 0.1 * epoch, "saturated_share": 0.5 + seed / 10, "mean_abs_action": 0.9}
+            values |= {"overestimation": 4.0 * seed, "final_distance": 0.05}
+            writer.writerow([values.get(key, 0.0) for key in fields])
+    info: dict[str, object] = {"wall_s": 60.0, "matmul_gflops": 50.0, "torch_threads": 1}
+    if versions:
+        info["versions"] = versions
+    (folder / f"seed_{seed}.json").write_text(json.dumps(info))
+
+
+def test_the_report_shows_the_diagnostics_beside_success_and_says_where_versions_differ(tmp_path: Path) -> None:
+    groups = [
+        {"name": "new", "task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [0, 1]},
+        {"name": "old", "task": "UR3Reach-v0", "variants": ["conther_v1"], "seeds": [0]},
+    ]
+    loaded = study.Study.load(write_study(tmp_path, "diag", groups, 5))
+    results = tmp_path / "results"
+    _write_run(results / "new" / "conther_v1", 0, 5, True, {"mujoco": "4.2.0", "torch": "2.13.0"})
+    _write_run(results / "new" / "conther_v1", 1, 5, True, {"mujoco": "4.2.0", "torch": "2.13.0"})
+    _write_run(results / "old" / "conther_v1", 0, 5, False, {"mujoco": "4.1.0", "torch": "2.13.0"})
+    table = reports.diagnostics_table(loaded)
+    rows = [line for line in table.splitlines() if line.startswith("| new/")]
+    # Means over the last 5 epochs, then over seeds: saturation 0.5 and 0.6, overestimation 0 and 4.
+    assert rows == ["| new/conther_v1 | 2 | 0.300 [0.300, 0.300] | 0.550 [0.500, 0.600] | 0.900 [0.900, 0.900] "
+                    "| 2.00 [0.00, 4.00] | 0.050 [0.050, 0.050] |"]  # fmt: skip
+    assert "old/" not in table  # its CSV has no diagnostics: no row rather than a row of n/a
+    assert reports.versions_note(loaded).splitlines()[-1] == "- mujoco: 4.1.0 (old/conther_v1); 4.2.0 (new/conther_v1)"
+    assert "torch" not in reports.versions_note(loaded)  # the same everywhere: not said
+    # A CSV with an empty cell (a column an older version left blank for an epoch) reads as NaN.
+    path = results / "old" / "conther_v1" / "seed_0.csv"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join([lines[0] + ",q_start", *(line + "," for line in lines[1:])]) + "\n")
+    assert np.isnan(read_epochs(path)["q_start"]).all() and len(read_epochs(path)["epoch"]) == 5
+    # And the whole report carries both sections.
+    text = reports.report(loaded)
+    assert "Diagnostics of the deterministic validation actions" in text and "different library versions" in text

@@ -58,18 +58,28 @@ def cpu_model() -> str:
     )
 
 
+#: What of a checkout decides a run's numbers: ``-dirty`` in :func:`source_commit` means one of these differs.
+SOURCE_PATHS = ("sb3_conther", "envs", "hyperparams", "studies", "setup.cfg", "pyproject.toml")
+
+
 def source_commit() -> str:
     """
-    The git commit of the sb3_conther source that runs, with ``-dirty`` if a tracked file differs from it.
+    The git commit of the sb3_conther source that runs, with ``-dirty`` if a tracked file of :data:`SOURCE_PATHS`
+    differs from it.
 
     ``unknown`` where the package is not a git checkout (installed from a wheel) or git is missing.
     """
     folder = Path(__file__).resolve().parents[2]
+    git = ["git", "-C", str(folder)]
     try:
-        head = subprocess.run(["git", "-C", str(folder), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        top = subprocess.run([*git, "rev-parse", "--show-toplevel"], capture_output=True, text=True, timeout=10)
+        if top.returncode != 0 or Path(top.stdout.strip()).resolve() != folder:
+            return "unknown"  # installed into a folder that some other repository holds (a venv inside a checkout)
+        head = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
         if head.returncode != 0:
             return "unknown"
-        status = ["git", "-C", str(folder), "status", "--porcelain", "--untracked-files=no"]
+        # The code and the settings that make a run's numbers; not the results and docs that studies rewrite.
+        status = [*git, "status", "--porcelain", "--untracked-files=no", "--", *SOURCE_PATHS]
         changed = subprocess.run(status, capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.TimeoutExpired):
         return "unknown"

@@ -399,12 +399,14 @@ def _arms(study: Study) -> dict[str, tuple[str, str]]:
 def diagnostics_table(study: Study, last: int = 5) -> str:
     """
     Per arm, the validation diagnostics (:data:`DIAGNOSTIC_COLUMNS`) beside success: the mean over its seeds of each
-    run's mean over the last ``last`` epochs, with the 95 % bootstrap interval. Empty when no run recorded them.
+    run's mean over the last ``last`` epochs, with the 95 % bootstrap interval, over the runs that recorded them (the
+    seeds column counts those). Empty when no run recorded them.
     """
     rows = []
     for name, (group, variant) in _arms(study).items():
-        runs = _variant_runs(study, group, variant)
-        if not runs or not any("saturated_share" in run for run in runs.values()):
+        # Only the runs that recorded the diagnostics (an arm may hold older runs too): the seeds and success of those.
+        runs = {seed: run for seed, run in _variant_runs(study, group, variant).items() if "saturated_share" in run}
+        if not runs:
             continue
         success = _mean_interval(_metrics(runs, last)["success"])
         cells = []
@@ -418,8 +420,8 @@ def diagnostics_table(study: Study, last: int = 5) -> str:
     return "\n".join(
         [
             f"Diagnostics of the deterministic validation actions, means over the last {last} epochs [95 % bootstrap "
-            "interval over seeds]; the actions in the actor's [-1, 1] units; overestimation in units of return "
-            "(its episode's discounted return left out of the critic's value at the episode's start):",
+            "interval over seeds]; the actions in the actor's [-1, 1] units; the overestimation is the first critic's "
+            "value at each validation episode's start minus the discounted return that episode then got:",
             "",
             f"| arm | seeds | success rate (paper's metric) | {heading} |",
             "|---|---|---|" + "---|" * len(DIAGNOSTIC_COLUMNS),

@@ -50,6 +50,13 @@ PAPER_VARIANTS = ("conther_v1", "conther_v0", "td3_context", "td3_her", "td3")
 PAPER_EPOCHS = {"UR3Reach-v0": 25, "UR3Sinusoid-v0": 20, "UR3Circle-v0": 20, "UR3Spiral-v0": 20}
 #: rl_zoo3's CLI with sb3_conther registered, from any folder (``python -m sb3_conther``, as zoo_plugin.py).
 ZOO_LAUNCHER = ("-m", "sb3_conther")
+#: The same for a run's training process, which ignores Ctrl-C (SIGINT) from its first instruction: its parent
+#: stops it and says where (CPython keeps an inherited SIG_IGN). ``-m`` would import torch and rl_zoo3 first.
+TRAIN_LAUNCHER = (
+    "-c",
+    "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+    "import runpy; runpy.run_module('sb3_conther', run_name='__main__', alter_sys=True)",
+)
 
 
 def label(variant: str) -> str:
@@ -82,7 +89,8 @@ def read_epochs(path: Path) -> dict[str, np.ndarray]:
     """An ``epochs.csv`` as one array per column (empty for a file with no epoch yet)."""
     with open(path, newline="") as file:
         rows = list(csv.DictReader(file))
-    return {key: np.array([float(row[key]) for row in rows]) for key in rows[0]} if rows else {}
+    # An empty cell (a column an older version did not write for that epoch) reads as NaN.
+    return {key: np.array([float(row[key] or "nan") for row in rows]) for key in rows[0]} if rows else {}
 
 
 def complete(values: dict[str, np.ndarray], epochs: int, stop_when_solved: int | None = None) -> bool:
@@ -131,7 +139,8 @@ class Run:
     def _zoo(self, command: str, folder: Path, *options: str) -> list[str]:
         """rl_zoo3's ``command`` (with sb3_conther registered) for this run in ``folder``, with its env settings."""
         env_kwargs = ["--env-kwargs", *(f"{key}:{value!r}" for key, value in self.env_kwargs)] if self.env_kwargs else []
-        zoo = [sys.executable, *ZOO_LAUNCHER, command, "--algo", self.algo, "--env", self.task, "-f", str(folder)]
+        launcher = TRAIN_LAUNCHER if command == "train" else ZOO_LAUNCHER
+        zoo = [sys.executable, *launcher, command, "--algo", self.algo, "--env", self.task, "-f", str(folder)]
         return [*zoo, "--seed", str(self.seed), *options, *env_kwargs]
 
     def zoo_command(self, folder: Path) -> list[str]:

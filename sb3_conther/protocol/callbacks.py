@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 import os
 import shutil
 import warnings
@@ -126,8 +127,8 @@ class EpochEvalCallback(BaseCallback):
         with open(self.csv_path, "w", newline="") as file:
             writer = csv.writer(file)
             writer.writerow(EPOCH_FIELDS)
-            # Epochs of a run begun before 0.5.0 have no diagnostics: their cells stay empty (NaN when read).
-            writer.writerows([row.get(key, "") for key in EPOCH_FIELDS] for row in self.history)
+            # Epochs of a run begun before the diagnostics existed have none: NaN in their cells.
+            writer.writerows([row.get(key, math.nan) for key in EPOCH_FIELDS] for row in self.history)
 
     def _on_training_start(self) -> None:
         # A budget shorter than what is left of the current epoch writes no epoch at all: say so now.
@@ -284,7 +285,11 @@ class EpochEvalCallback(BaseCallback):
             action = self._actor_units(local_vars["actions"][env_index])
             actions.append(action)
             if env_index not in pending:  # the episode's first step
-                observation = {key: value[env_index : env_index + 1] for key, value in local_vars["observations"].items()}
+                seen = local_vars["observations"]
+                if isinstance(seen, dict):
+                    observation = {key: value[env_index : env_index + 1] for key, value in seen.items()}
+                else:
+                    observation = seen[env_index : env_index + 1]
                 pending[env_index] = (self._critic_value(observation, action), 0.0, 1.0)
             value, discounted, weight = pending[env_index]
             pending[env_index] = (value, discounted + weight * reward, weight * gamma)
@@ -320,7 +325,7 @@ class EpochEvalCallback(BaseCallback):
             return np.asarray(policy.scale_action(np.asarray(action)), dtype=np.float64)
         return np.asarray(action, dtype=np.float64)
 
-    def _critic_value(self, observation: dict[str, np.ndarray], action: np.ndarray) -> float:
+    def _critic_value(self, observation: dict[str, np.ndarray] | np.ndarray, action: np.ndarray) -> float:
         """The first critic's value of one observation and one action in [-1, 1] (NaN for a model with no critic)."""
         critic = getattr(self.model.policy, "critic", None)
         if critic is None:
@@ -366,7 +371,7 @@ class EpochEvalCallback(BaseCallback):
         # after the last one, so the final epoch would otherwise not reach TensorBoard or the CSV.
         self.logger.dump(self.num_timesteps)
         with open(self.csv_path, "a", newline="") as file:
-            csv.writer(file).writerow([row.get(key, "") for key in EPOCH_FIELDS])
+            csv.writer(file).writerow([row.get(key, math.nan) for key in EPOCH_FIELDS])
         if self.verbose:
             print(
                 # Within 80 columns for the paper's budgets (the mean reward and the diagnostics are in epochs.csv).
