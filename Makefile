@@ -7,7 +7,7 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-EXTRAS ?= tests,cluster,docs
+EXTRAS ?= tests,cluster,docs,deploy
 TORCH ?= torch==2.13.0
 TORCH_INDEX ?= auto
 

@@ -204,10 +204,11 @@ class CONTHER(TD3):
         if exploration_noise < 0:
             raise ValueError(f"exploration_noise is a standard deviation (0 for none), got {exploration_noise!r}.")
         self.exploration_noise = float(exploration_noise)
-        if self.action_noise is None and self.exploration_noise > 0 and isinstance(self.action_space, spaces.Box):
-            # What rl_zoo3 builds for `noise_type: normal` (hyperparams/*.yml), so that both train alike. No env
-            # (CONTHER.load): the saved model's own noise comes with its data.
-            n_actions = self.action_space.shape[-1]
+        # No env (CONTHER.load without one): no action space yet, and the saved model's own noise comes with its data.
+        action_space = getattr(self, "action_space", None)
+        if self.action_noise is None and self.exploration_noise > 0 and isinstance(action_space, spaces.Box):
+            # What rl_zoo3 builds for `noise_type: normal` (hyperparams/*.yml), so that both train alike.
+            n_actions = action_space.shape[-1]
             self.action_noise = NormalActionNoise(np.zeros(n_actions), self.exploration_noise * np.ones(n_actions))
         _warn_if_targets_move_per_step(target_update, train_freq, tau)
         if actor_q not in ACTOR_Q_MODES:

@@ -119,3 +119,12 @@ contrasts:
   - [mlp_stack6-paper-episode, mlp-paper-episode]
   - [conther_v1, transformer-paper-episode]
   - [conther_v1, mlp_stack6-paper-episode]
+  # SB3's MLP under the paper's loss with delayed targets, against CONTHER-v1 on its K=6 window.
+  - [mlp-paper-delayed, conther_v1]
+  # The network's effect under the paper's loss alone, over its two target schedules.
+  - name: transformer minus MLP under the paper's loss
+    weights:
+      transformer-paper-delayed: 0.5
+      transformer-paper-episode: 0.5
+      mlp-paper-delayed: -0.5
+      mlp-paper-episode: -0.5

@@ -37,7 +37,7 @@ groups:
     env_kwargs: {include_velocities: true}
     variants: [conther_v1, td3_her]
   # Tighter success radii (FetchReach's 0.05 m, and 0.02 m) than the task's 0.1 m: stopping on a small
-  # target needs the speed the arm still carries.
+  # target may need the speed the arm still carries (a hypothesis these runs do not test).
   - name: radius_0.05
     task: UR3Reach-v0
     env_kwargs: {distance_threshold: 0.05}
@@ -53,3 +53,10 @@ contrasts:
   - [delay2_actions_K0/td3_her, delay2/td3_her]
   - [velocities/td3_her, default/conther_v1]
   - [default/conther_v1, velocities/conther_v1]
+  # How much more the window pays when its tokens hold the past actions: its gain with them minus without them.
+  - name: window x past actions under the delay
+    weights:
+      delay2_actions/conther_v1: 1
+      delay2_actions_K0/td3_her: -1
+      delay2/conther_v1: -1
+      delay2/td3_her: 1

@@ -423,6 +423,10 @@ ALLOWED = [
     Allowed("success radii 0.05 and 0.02 m", "the regimes study's success thresholds, env settings", "studies/regimes.yml"),
     Allowed("polyak steps of 0.05", "TD3's tau, a hyperparameter", "hyperparams/sb3_td3_her.yml"),
     Allowed("mujoco 3.11", "a package version"),
+    Allowed(
+        "with rewards of -1 and gamma 0.98 a return lies between -50 and 0",
+        "the task's reward and discount, and arithmetic: a sum of -gamma^t is at least -1 / (1 - gamma)",
+    ),
     Allowed("in 0.1.0 (0.844 and 0.824)", "0.1.0's seed-0 run, which kept no per-epoch CSV", "docs/compare_reach_seed0.md"),
     Allowed(
         "CONTHER-v1 0.844, CONTHER-v0 0.846, TD3+HER 0.824, TD3 0.355, TD3+Context 0.228",
@@ -585,7 +589,7 @@ def test_an_added_sentence_with_a_made_up_figure_fails() -> None:
     anchor = "the paper's ranking holds, its gap over TD3+HER does not."
     assert text.count(anchor) == 1
     (problem,) = added_problems(text.replace(anchor, anchor + " The window adds 12.3 points."))
-    assert "'12.3'" in problem and "generated blocks of decomposition, reach" in problem
+    assert "'12.3'" in problem and "generated blocks of actor_loss, decomposition, reach" in problem
     # Where a paragraph names no study, even a figure of the tables does not pass.
     (problem,) = added_problems(text.replace("## Where things stand", "The window adds 0.626.\n\n## Where things stand"))
     assert "'0.626'" in problem and "it names no study" in problem

@@ -169,6 +169,32 @@ def test_stops_when_solved(tmp_path: Path) -> None:
     assert not finished(tmp_path / "run", epochs=25, stop_when_solved=4)
 
 
+def test_a_solved_bar_below_one_counts_epochs_at_or_above_it(tmp_path: Path) -> None:
+    """FetchPush's rule, 0.9 for 5 epochs: an epoch at exactly 0.9 counts, one at 0.85 breaks the streak."""
+    from sb3_conther import EpochEvalCallback
+    from sb3_conther.experiments.runs import complete
+    from sb3_conther.experiments.study import Study
+
+    final = [0.2, 0.9, 0.95, 1.0, 0.9, 0.85, 0.9, 0.9, 0.95, 1.0, 0.9]
+    values = {"epoch": np.arange(1, 12), "final_success_rate": np.array(final)}
+    assert complete(values, epochs=400, stop_when_solved=5, solved_success=0.9)
+    assert not complete({k: v[:10] for k, v in values.items()}, epochs=400, stop_when_solved=5, solved_success=0.9)
+    assert not complete(values, epochs=400, stop_when_solved=5)  # the bar of 1.0
+    assert not complete(values, epochs=400, stop_when_solved=None, solved_success=0.9)
+    assert complete(values, epochs=11)
+    # A study file names the bar; a study without one keeps 1.0.
+    spec = {"study": "s", "results": "r", "stop_when_solved": 5, "solved_success": 0.9, "groups": [{"task": "UR3Reach-v0"}]}
+    (tmp_path / "s.yml").write_text(yaml.safe_dump(spec))
+    study = Study.load(tmp_path / "s.yml")
+    assert (study.stop_when_solved, study.solved_success) == (5, 0.9) and study.complete(values, 400)
+    assert any("solved_success=0.9" in part for part in study.run(study.cells()[0]).zoo_command(tmp_path))
+    del spec["solved_success"]
+    (tmp_path / "s.yml").write_text(yaml.safe_dump(spec))
+    assert Study.load(tmp_path / "s.yml").solved_success == 1.0
+    with pytest.raises(ValueError, match=r"solved_success is a final-step success rate in \(0, 1\], got 90"):
+        EpochEvalCallback(stop_when_solved=5, solved_success=90)
+
+
 def test_a_gymnasium_mujoco_env_comes_back_from_a_checkpoint_with_its_state(tmp_path: Path) -> None:
     """
     Gymnasium's MuJoCo envs (and Gymnasium-Robotics' FetchReach) pickle through EzPickle, which rebuilds a new,

@@ -56,6 +56,7 @@ def comparison(args: argparse.Namespace, results: Path) -> studies.Study:
         hyperparams=args.hyperparams,
         overrides=[f"buffer_size:{args.buffer_size}"] if args.buffer_size else [],
         stop_when_solved=args.stop_when_solved,
+        solved_success=args.solved_success,
     )
 
 
@@ -114,7 +115,7 @@ def _train(study: studies.Study, cells: list[studies.Cell], args: argparse.Names
         pool.shutdown(wait=True, cancel_futures=True)
         for cell in cells:
             folder = study.run_folder(args.out.parent, cell)
-            if not runner.finished(folder, cell.epochs, study.stop_when_solved):
+            if not study.finished(folder, cell.epochs):
                 print(f"interrupted: {cell.variant} seed {cell.seed} at epoch {studies.epochs_done(folder)} of {cell.epochs}")
         again = "the same make command" if "MAKELEVEL" in os.environ else "the same command"
         print(f"{again} continues from there: {shlex.join(['python', '-m', 'sb3_conther.compare', *args.command_line])}")
@@ -162,7 +163,15 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--stop-when-solved",
         type=int,
         metavar="N",
-        help="stop a run once final-step success has been 1.0 for N epochs in a row (default: the full budget)",
+        help="stop a run once final-step success has been at least --solved-success for N epochs in a row "
+        "(default: the full budget)",
+    )
+    parser.add_argument(
+        "--solved-success",
+        type=float,
+        default=1.0,
+        metavar="RATE",
+        help="the final-step success that counts towards --stop-when-solved (default 1.0)",
     )
     parser.add_argument(
         "--video",
@@ -207,7 +216,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.video is not None:
         for cell in cells:
             folder = study.run_folder(args.out.parent, cell)
-            if runner.finished(folder, cell.epochs, args.stop_when_solved):
+            if runner.finished(folder, cell.epochs, args.stop_when_solved, args.solved_success):
                 videos = args.out / "videos" / f"{cell.variant}_seed_{cell.seed}"
                 print(f"video: {study.run(cell, args.threads).record_video(folder, args.video, videos)}", flush=True)
     path, figure, table, curves = write_report(study, args.out, args.last)

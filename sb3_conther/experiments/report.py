@@ -116,11 +116,13 @@ def read_results(
     variants: Sequence[str] | None = None,
     stop_when_solved: int | None = None,
     seeds: Sequence[int] | None = None,
+    solved_success: float = 1.0,
 ) -> tuple[dict[str, Runs], list[str]]:
     """
     Finished runs per variant and seed from ``<folder>/<variant>/seed_<s>.csv`` (of ``variants`` and ``seeds``), and the rest.
 
-    A run is finished with all its epochs (cut to ``epochs``), or stopped solved under ``stop_when_solved``.
+    A run is finished with all its epochs (cut to ``epochs``), or stopped solved under ``stop_when_solved`` and
+    ``solved_success``.
     """
     finished: dict[str, Runs] = {}
     partial = []
@@ -129,7 +131,7 @@ def read_results(
         variant, seed = path.parent.name, int(path.stem.removeprefix("seed_"))
         if (variants is not None and variant not in variants) or (seeds is not None and seed not in seeds):
             continue
-        if values and runner.complete(values, epochs, stop_when_solved):
+        if values and runner.complete(values, epochs, stop_when_solved, solved_success):
             finished.setdefault(variant, {})[seed] = {key: value[:epochs] for key, value in values.items()}
         else:
             partial.append(f"{variant}/seed_{seed} ({len(values.get('epoch', []))} of {epochs} epochs)")
@@ -356,7 +358,7 @@ def factorial_report(study: Study, last: int = 5) -> str:
             value, low, high = _effect(samples, functools.partial(_weighted, weights=signs[:, f] * signs[:, g] / 2 ** (k - 2)))
             clear = " (its interval excludes 0)" if low > 0 or high < 0 else ""
             lines.append(f"- {names[f]} x {names[g]}: {_fmt(value, low, high, 1, True)}{clear}")
-    if study.contrasts:
+    if study.contrasts or study.weighted_contrasts:
         lines += ["", contrasts_section(study, last)]
     return "\n".join(lines)
 
@@ -364,10 +366,22 @@ def factorial_report(study: Study, last: int = 5) -> str:
 def contrasts_section(study: Study, last: int = 5) -> str:
     """The declared contrasts: ours minus the baseline in the paper's metric, with the bootstrap interval over seeds."""
     lines = ["Contrasts, percentage points of success rate [95 % bootstrap interval over seeds]:", ""]
+
+    def success(item: str) -> np.ndarray:
+        return _metrics(_variant_runs(study, *study.contrast_runs(item)), last)["success"]
+
     for ours, other in study.contrasts:
-        a, b = (_metrics(_variant_runs(study, *study.contrast_runs(item)), last)["success"] for item in (ours, other))
+        a, b = success(ours), success(other)
         text = _fmt(*_effect([a, b], _diff), 1, True) if len(a) and len(b) else "not yet"
         lines.append(f"- {ours} minus {other}: {text}")
+    for name, weights in study.weighted_contrasts:
+        samples = [success(item) for item in weights]
+        terms = " ".join(
+            f"{'+' if w >= 0 else '-'} {'' if abs(w) == 1 else f'{abs(w):g} '}{item}" for item, w in weights.items()
+        ).removeprefix("+ ")
+        statistic = functools.partial(_weighted, weights=np.array(list(weights.values())))
+        text = _fmt(*_effect(samples, statistic), 1, True) if all(len(x) for x in samples) else "not yet"
+        lines.append(f"- {name} ({terms}): {text}")
     return "\n".join(lines)
 
 
@@ -501,7 +515,7 @@ def report(study: Study, last: int = 5) -> str:
             table, _ = group_table(study, group, task, epochs, last)
             figure = plot_group(study, group, task, epochs, study.results)
             parts.append(table + (f"\n\n![{group}]({figure.name})" if figure else ""))
-        if study.contrasts:
+        if study.contrasts or study.weighted_contrasts:
             parts.append(contrasts_section(study, last))
     for extra in (diagnostics_table(study, last), versions_note(study)):
         if extra:

@@ -93,20 +93,27 @@ def read_epochs(path: Path) -> dict[str, np.ndarray]:
     return {key: np.array([float(row[key] or "nan") for row in rows]) for key in rows[0]} if rows else {}
 
 
-def complete(values: dict[str, np.ndarray], epochs: int, stop_when_solved: int | None = None) -> bool:
-    """Whether a run's epochs are all there, or it stopped solved (final-step success 1.0 for the last N epochs)."""
+def complete(
+    values: dict[str, np.ndarray], epochs: int, stop_when_solved: int | None = None, solved_success: float = 1.0
+) -> bool:
+    """
+    Whether a run's epochs are all there, or it stopped solved: final-step success at least ``solved_success``
+    for the last ``stop_when_solved`` epochs.
+    """
     if len(values.get("epoch", [])) >= epochs:
         return True
     final = values.get("final_success_rate", np.array([]))
-    return stop_when_solved is not None and len(final) >= stop_when_solved and bool(np.all(final[-stop_when_solved:] == 1.0))
+    if stop_when_solved is None or len(final) < stop_when_solved:
+        return False
+    return bool(np.all(final[-stop_when_solved:] >= solved_success))
 
 
-def finished(folder: Path, epochs: int, stop_when_solved: int | None = None) -> bool:
+def finished(folder: Path, epochs: int, stop_when_solved: int | None = None, solved_success: float = 1.0) -> bool:
     """Whether the run in ``folder`` has its model (a whole zip: SB3 writes it in place) and is :func:`complete`."""
     path = find_epochs(folder)
     if path is None or not any(zipfile.is_zipfile(model) for model in path.parent.glob("*.zip")):
         return False
-    return complete(read_epochs(path), epochs, stop_when_solved)
+    return complete(read_epochs(path), epochs, stop_when_solved, solved_success)
 
 
 def episode_steps(env_id: str) -> int:
@@ -132,6 +139,7 @@ class Run:
     #: rl_zoo3 ``--hyperparams`` entries, ``key:value``.
     overrides: tuple[str, ...] = ()
     stop_when_solved: int | None = None
+    solved_success: float = 1.0
     threads: int = 1
     #: In the foreground, with rl_zoo3's progress bar, instead of into ``train.log``.
     progress: bool = False
@@ -147,7 +155,7 @@ class Run:
         callback = (
             f"[{{'sb3_conther.EpochEvalCallback': dict(episodes_per_epoch={self.episodes_per_epoch}, "
             f"n_eval_episodes={self.eval_episodes}, checkpoint_dir={str(folder / 'checkpoints')!r}, "
-            f"stop_when_solved={self.stop_when_solved})}}]"
+            f"stop_when_solved={self.stop_when_solved}, solved_success={self.solved_success!r})}}]"
         )
         n_timesteps = self.epochs * self.episodes_per_epoch * episode_steps(self.task)
         options = ["-conf", str(self.hyperparams / f"{self.variant}.yml"), "-n", str(n_timesteps)]
@@ -163,7 +171,7 @@ class Run:
             training process and raises ``RunStopped`` (a study worker that lost its claim).
         """
         name = f"{self.variant} seed {self.seed}"
-        if finished(folder, self.epochs, self.stop_when_solved):
+        if finished(folder, self.epochs, self.stop_when_solved, self.solved_success):
             return f"{name}: done before, kept"
         folder.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads)}
@@ -175,7 +183,8 @@ class Run:
             returncode = _wait(subprocess.Popen(self.zoo_command(folder), env=env, stdout=log, stderr=stderr), should_stop)
         if returncode != 0:
             raise RuntimeError(f"{name} failed (exit {returncode}); see {folder / 'train.log'}")
-        if not finished(folder, self.epochs, self.stop_when_solved):  # ended early from outside (rl_zoo3 exits 0)
+        # Ended early from outside (rl_zoo3 exits 0)?
+        if not finished(folder, self.epochs, self.stop_when_solved, self.solved_success):
             found = find_epochs(folder)
             done = len(read_epochs(found).get("epoch", [])) if found is not None else 0
             return f"{name}: stopped at epoch {done} of {self.epochs}"

@@ -97,10 +97,23 @@ class Study:
     factors: dict[str, list[str]] = field(default_factory=dict)
     #: Pairs of groups whose difference the report gives, (ours, baseline).
     contrasts: list[tuple[str, str]] = field(default_factory=list)
+    #: Linear contrasts beyond pairs, (label, {item: weight}): a difference of differences (an interaction), or
+    #: one factor's effect at one level of another, each item a group or ``<group>/<variant>``.
+    weighted_contrasts: list[tuple[str, dict[str, float]]] = field(default_factory=list)
     #: Groups whose runs another study already holds: group name -> that study's ``<results>/<group>`` folder.
     reused: dict[str, Path] = field(default_factory=dict)
-    #: A run ends once final-step success has been 1.0 for this many epochs in a row (None: every epoch).
+    #: A run ends once final-step success has been at least ``solved_success`` for this many epochs in a row
+    #: (None: every epoch).
     stop_when_solved: int | None = None
+    solved_success: float = 1.0
+
+    def complete(self, values: dict[str, np.ndarray], epochs: int) -> bool:
+        """:func:`runs.complete` under this study's rule for a solved run."""
+        return runner.complete(values, epochs, self.stop_when_solved, self.solved_success)
+
+    def finished(self, folder: Path, epochs: int) -> bool:
+        """:func:`runs.finished` under this study's rule for a solved run."""
+        return runner.finished(folder, epochs, self.stop_when_solved, self.solved_success)
 
     def run_folder(self, runs: Path, cell: Cell) -> Path:
         """Where ``cell`` trains: ``<runs>/<study>/<group>/<variant>/seed_<s>``."""
@@ -121,6 +134,7 @@ class Study:
             env_kwargs=cell.env_kwargs,
             overrides=overrides,
             stop_when_solved=self.stop_when_solved,
+            solved_success=self.solved_success,
             threads=threads,
             progress=progress,
         )
@@ -169,20 +183,36 @@ class Study:
             overrides=[str(item) for item in spec.get("overrides", [])],
             factors={str(name): [str(level) for level in levels] for name, levels in (spec.get("factors") or {}).items()},
             stop_when_solved=spec.get("stop_when_solved"),
+            solved_success=float(spec.get("solved_success", 1.0)),
         )
         for group in study.groups:
             if isinstance(group, dict) and group.get("reuse"):
                 study.reused[str(group.get("name", group.get("task")))] = root / str(group["reuse"])
         study.cells()  # checks the groups
         for pair in spec.get("contrasts") or []:
-            if not (isinstance(pair, list) and len(pair) == 2):
-                raise ValueError(f"{path}: a contrast is a pair [ours, baseline] of groups or group/variant; got {pair!r}")
-            for item in map(str, pair):
+            weighted = isinstance(pair, dict)
+            if weighted and not (
+                set(pair) == {"name", "weights"} and isinstance(pair["weights"], dict) and len(pair["weights"]) >= 2
+            ):
+                raise ValueError(
+                    f"{path}: a weighted contrast is {{name: <label>, weights: {{<group or group/variant>: <weight>, ...}}}} "
+                    f"with two or more items; got {pair!r}"
+                )
+            if not weighted and not (isinstance(pair, list) and len(pair) == 2):
+                raise ValueError(
+                    f"{path}: a contrast is a pair [ours, baseline] of groups or group/variant, or a weighted one "
+                    f"{{name, weights}}; got {pair!r}"
+                )
+            for item in map(str, pair["weights"] if weighted else pair):
                 try:
                     study.contrast_runs(item)
                 except ValueError as error:
                     raise ValueError(f"{path}: {error}") from None
-            study.contrasts.append((str(pair[0]), str(pair[1])))
+            if weighted:
+                weights = {str(item): float(weight) for item, weight in pair["weights"].items()}
+                study.weighted_contrasts.append((str(pair["name"]), weights))
+            else:
+                study.contrasts.append((str(pair[0]), str(pair[1])))
         return study
 
     def contrast_runs(self, item: str) -> tuple[str, str]:
@@ -208,7 +238,8 @@ class Study:
         """:func:`read_results` of the group's declared variants (or ``variants``) and seeds, under the study's rules."""
         declared = [cell for cell in self.cells() if cell.group == group]
         seeds, variants = sorted({cell.seed for cell in declared}), variants or self.group_variants(group)
-        return read_results(self.group_results(group), epochs or declared[0].epochs, variants, self.stop_when_solved, seeds)
+        folder, epochs = self.group_results(group), epochs or declared[0].epochs
+        return read_results(folder, epochs, variants, self.stop_when_solved, seeds, self.solved_success)
 
     def cells(self) -> list[Cell]:
         """Every run the groups declare, checked, seed-major: each group's first seeds, then the next."""
@@ -284,7 +315,7 @@ def open_queue(study: Study, storage: str, heartbeat: float | None = None, grace
 def committed(study: Study, cell: Cell) -> bool:
     """Whether the results already hold every epoch of ``cell``: the run is done, wherever it ran."""
     path = study.results_csv(cell)
-    return path.is_file() and runner.complete(runner.read_epochs(path), cell.epochs, study.stop_when_solved)
+    return path.is_file() and study.complete(runner.read_epochs(path), cell.epochs)
 
 
 def select(study: Study, only: Sequence[str] | None) -> list[Cell]:
@@ -385,7 +416,7 @@ def recover(study: Study, queue: RunQueue) -> list[str]:
             held = row["claim"] == token
             try:  # another process on this disk may move or delete the same files meanwhile: then skip them
                 if held and row["state"] == "complete" and not done:
-                    if runner.complete(runner.read_epochs(path), cell.epochs, study.stop_when_solved):
+                    if study.complete(runner.read_epochs(path), cell.epochs):
                         if _move_in(written, token):  # not if another recover() moved them first
                             moved.append(cell.key)
                         done = True  # any other attempt's files are stale now
@@ -484,7 +515,7 @@ def run_cell(
     if cell.group in study.reused:
         raise RuntimeError(f"{cell.key} reuses the runs in {study.reused[cell.group]}; train it in the study that holds them")
     run, folder, written = study.run(cell, threads, progress), study.run_folder(runs, cell), study.results_csv(cell)
-    if committed(study, cell) and not runner.finished(folder, cell.epochs, study.stop_when_solved):
+    if committed(study, cell) and not study.finished(folder, cell.epochs):
         # Queued before its CSV came in from elsewhere (another machine, a pull): the results decide.
         value = float(np.mean(runner.read_epochs(written)["success_rate"][-5:]))
         if publish is not None:
@@ -493,7 +524,7 @@ def run_cell(
     latest = latest_checkpoint(folder / "checkpoints", verbose=0)  # the epoch it continues from: epoch_<n>, whole
     resumes_from = int(latest.name.removeprefix("epoch_")) if latest is not None else 0
     # A finished run is kept, not started again: its record of starts stays as it is.
-    kept = runner.finished(folder, cell.epochs, study.stop_when_solved)
+    kept = study.finished(folder, cell.epochs)
     this_start = None if kept else record_start(folder, resumes_from)
     gflops = matmul_gflops()
     start = time.perf_counter()
@@ -503,7 +534,7 @@ def run_cell(
         say(message)
     found = runner.find_epochs(folder)
     values = runner.read_epochs(found) if found is not None else {}
-    if found is None or not runner.complete(values, cell.epochs, study.stop_when_solved):
+    if found is None or not study.complete(values, cell.epochs):
         raise RuntimeError(f"{cell.key}: {len(values.get('epoch', []))} of {cell.epochs} epochs after training; see {folder}")
     value = float(np.mean(values["success_rate"][-5:]))
     compute = written.with_suffix(".json")

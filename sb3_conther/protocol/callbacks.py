@@ -66,8 +66,10 @@ class EpochEvalCallback(BaseCallback):
     :param eval_env: Validation env; None builds one from the training env.
     :param checkpoint_dir: Folder of this run's epoch checkpoints; None saves none and resumes nothing.
     :param keep_checkpoints: Keep the checkpoints after the run has ended normally.
-    :param stop_when_solved: Stop training once final-step success has been 1.0 for this many epochs
-        in a row (None: train to the budget).
+    :param stop_when_solved: Stop training once final-step success has been at least ``solved_success`` for
+        this many epochs in a row (None: train to the budget).
+    :param solved_success: The final-step success that counts towards ``stop_when_solved`` (1.0: every
+        validation episode ends at its goal; 0.9 is the usual bar on FetchPush).
     :param verbose: 1 prints a line per epoch.
     """
 
@@ -83,6 +85,7 @@ class EpochEvalCallback(BaseCallback):
         checkpoint_dir: str | None = None,
         keep_checkpoints: bool = False,
         stop_when_solved: int | None = None,
+        solved_success: float = 1.0,
         verbose: int = 1,
     ) -> None:
         super().__init__(verbose)
@@ -92,6 +95,8 @@ class EpochEvalCallback(BaseCallback):
             )
         if stop_when_solved is not None and stop_when_solved < 1:
             raise ValueError(f"stop_when_solved must be None or >= 1 epochs, got {stop_when_solved}.")
+        if not 0.0 < solved_success <= 1.0:
+            raise ValueError(f"solved_success is a final-step success rate in (0, 1], got {solved_success}.")
         self.checkpoint_dir = checkpoint_dir
         self._checkpointing = True  # False once the envs turned out not to pickle
         self.keep_checkpoints = keep_checkpoints
@@ -100,6 +105,7 @@ class EpochEvalCallback(BaseCallback):
         #: then continues from its last checkpoint instead of starting again.
         self.remove_checkpoints_after_save = False
         self.stop_when_solved = stop_when_solved
+        self.solved_success = solved_success
         self.solved = False
         self.episodes_per_epoch = episodes_per_epoch
         self.n_eval_episodes = n_eval_episodes
@@ -381,9 +387,12 @@ class EpochEvalCallback(BaseCallback):
             )
         streak = self.stop_when_solved
         if streak is not None and len(self.history) >= streak:
-            self.solved = all(r["final_success_rate"] == 1.0 for r in self.history[-streak:])
+            self.solved = all(r["final_success_rate"] >= self.solved_success for r in self.history[-streak:])
             if self.solved and self.verbose:
-                print(f"solved: final-step success 1.0 for {streak} epochs in a row; training stops", flush=True)
+                print(
+                    f"solved: final-step success >= {self.solved_success:g} for {streak} epochs in a row; training stops",
+                    flush=True,
+                )
         if self.checkpoint_dir is not None and self._checkpointing:
             try:
                 save_checkpoint(self.checkpoint_dir, self.epoch, self.model, self.eval_env, self._state())  # type: ignore[arg-type]
