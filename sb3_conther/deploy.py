@@ -33,6 +33,8 @@ import numpy as np
 import torch as th
 import yaml
 from gymnasium import spaces
+from sb3_contrib import TQC
+from sb3_contrib.tqc.policies import TQCPolicy
 from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
@@ -40,7 +42,8 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.sac.policies import SACPolicy
 from stable_baselines3.td3.policies import TD3Policy
 
-from conther_runtime import CURRENT_ONLY, ContextController, Layout, LayoutError, layout_path, percentiles
+import conther_envs  # noqa: F401  (registers the UR3 tasks that run rehearses on)
+from conther_runtime import CURRENT_ONLY, ContextController, Layout, LayoutError, layout_path, normalize, percentiles
 from sb3_conther.conther import CONTHER
 from sb3_conther.core.wrappers import window_len_of
 
@@ -80,9 +83,6 @@ def load(model: str | Path) -> tuple[BaseAlgorithm, Path, Path | None]:
     elif issubclass(policy, SACPolicy):
         algo = SAC
     else:
-        from sb3_contrib import TQC
-        from sb3_contrib.tqc.policies import TQCPolicy
-
         if not issubclass(policy, TQCPolicy):
             raise ValueError(
                 f"{path} holds a {policy.__name__}; deploy takes the deterministic actors of TD3, CONTHER, SAC and TQC"
@@ -239,6 +239,8 @@ def export(
         else:
             # torch deprecates the TorchScript exporter in favour of torch.export's; it still ships and is tested here.
             warnings.simplefilter("ignore", DeprecationWarning)
+            # The tracer notes each branch on a shape it fixes: the critics' stack size, a constant of the model.
+            warnings.simplefilter("ignore", th.jit.TracerWarning)
             axes = {name: {0: "batch"} for name in (*layout.keys, "action")}
             th.onnx.export(
                 actor,
@@ -272,7 +274,6 @@ def controller(model: str | Path | BaseAlgorithm, past_actions: bool | None = No
         source = str(path)
     layout = layout_of(loaded, settings, past_actions, source=source)
     if layout.normalization:
-        from conther_runtime import normalize
 
         def act(inputs: dict[str, np.ndarray]) -> np.ndarray:
             return loaded.policy.predict(normalize(layout, inputs), deterministic=True)[0]
@@ -294,8 +295,6 @@ def _literal(text: str) -> Any:
 
 def make_env(env_id: str, env_kwargs: dict[str, Any] | None = None) -> gym.Env:
     """The unwrapped task env (the one the controller reads raw): ``conther_envs`` registers the UR3 tasks."""
-    import conther_envs  # noqa: F401  (registers UR3Reach-v0, ...)
-
     if env_id.startswith("Fetch"):
         import gymnasium_robotics
 

@@ -192,6 +192,7 @@ def test_td3_settings_are_td3_parameter_for_parameter(policy: str) -> None:
         train_freq=(1, "episode"),
         gradient_steps=10,
         tau=0.02,
+        gamma=0.99,  # TD3's default, named: CONTHER's is the paper's 0.98
         action_noise=NormalActionNoise(np.zeros(2), 0.2 * np.ones(2)),
         **FAST,
     )

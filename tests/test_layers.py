@@ -21,6 +21,7 @@ LAYERS = {
     "sb3_conther.experiments": 4,
     "sb3_conther.study": 4,
     "sb3_conther.compare": 4,
+    "sb3_conther.deploy": 4,
     "sb3_conther.__main__": 4,
 }
 

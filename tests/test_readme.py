@@ -24,7 +24,8 @@ def test_the_quick_start_runs_as_written(tmp_path: Path) -> None:
 import json
 names = ("gamma", "tau", "batch_size", "gradient_steps", "action_l2", "actor_q", "target_update", "exploration_noise")
 settings = {name: getattr(conther, name) for name in names}
-settings |= {"train_freq": list(conther.train_freq), "noise": conther.action_noise._sigma.tolist()}
+settings |= {"train_freq": [conther.train_freq.frequency, conther.train_freq.unit.value]}
+settings |= {"noise": conther.action_noise._sigma.tolist()}
 settings |= {"learning_rate": conther.lr_schedule(1.0), "n_updates": conther._n_updates}
 print("SETTINGS", json.dumps(settings))
 """
@@ -41,7 +42,8 @@ print("SETTINGS", json.dumps(settings))
         "learning_rate": 1e-3,
         "n_updates": 4 * 40,  # the episodes ending at steps 150, 200, 250 and 300 (learning_starts 100)
     }
-    action = re.findall(r"\[([^\[\]]*)\]", result.stdout)[-1]  # the last print: one 6-joint action (numpy may wrap it)
+    printed = result.stdout.split("SETTINGS ")[0]  # the snippet's own output, before the settings
+    action = re.findall(r"\[([^\[\]]*)\]", printed)[-1]  # the snippet's last print: one 6-joint action (numpy may wrap it)
     values = [float(v) for v in action.split()]
     assert len(values) == 6 and all(-1.0 <= v <= 1.0 for v in values), action
 

@@ -55,8 +55,9 @@ def test_yaml_files_resolve() -> None:
     for path in (HYPERPARAMS / f"{name}.yml" for name in PAPER_VARIANTS):
         with open(path) as file:
             config = yaml.load(file, Loader=yaml.UnsafeLoader)
-        # The variants of studies/fetch.yml also carry gymnasium-robotics' FetchReach-v4.
-        fetch = {"FetchReach-v4"} if path.stem in ("conther_v1", "td3_her") else set()
+        # The variants of studies/fetch.yml also carry gymnasium-robotics' FetchReach-v4, and those of
+        # studies/fetch_push.yml FetchPush-v4.
+        fetch = {"FetchReach-v4", "FetchPush-v4"} if path.stem in ("conther_v1", "td3_her") else set()
         assert set(config) == set(TASKS) | fetch, path.name
         for env_id, params in config.items():
             assert params["train_freq"] == [1, "episode"] and params["gradient_steps"] == 40
@@ -65,9 +66,9 @@ def test_yaml_files_resolve() -> None:
             # Algorithm 1's schedule: one soft update per episode, the HER baselines' polyak; gamma 1 - 1/T.
             assert (params["target_update"], params["tau"]) == ("episode", 0.05), path.name
             assert params["gamma"] == pytest.approx(1 - 1 / steps), (path.name, env_id)
-            reaching = env_id in ("UR3Reach-v0", "FetchReach-v4")
-            assert params.get("env_kwargs") == (None if reaching else {"update_every": 3})
-            epochs = {"UR3Reach-v0": 25, "FetchReach-v4": 10}.get(env_id, 20)
+            moving_target = env_id in ("UR3Sinusoid-v0", "UR3Circle-v0", "UR3Spiral-v0")
+            assert params.get("env_kwargs") == ({"update_every": 3} if moving_target else None)
+            epochs = {"UR3Reach-v0": 25, "FetchReach-v4": 10, "FetchPush-v4": 400}.get(env_id, 20)
             assert params["n_timesteps"] == epochs * 50 * steps, (path.name, env_id)
             assert params["policy"] in CONTHER.policy_aliases and params["policy"] in TD3.policy_aliases
             kwargs = {
@@ -320,6 +321,7 @@ def test_compare_hands_env_kwargs_to_rl_zoo3_as_written_and_refuses_bad_items(tm
     args = argparse.Namespace(
         env="UR3Reach-v0", variants=["conther_v1"], seeds=[0], epochs=2, env_kwargs=given, algo="conther", buffer_size=500,
         out=tmp_path / "cmp", episodes_per_epoch=2, eval_episodes=1, hyperparams=SHIPPED, stop_when_solved=None,
+        solved_success=1.0,
     )  # fmt: skip
     study = compare.comparison(args, tmp_path / "results")
     (cell,) = study.cells()

@@ -35,6 +35,7 @@ from sb3_conther.experiments import report as reports
 from sb3_conther.experiments import runs as runner
 from sb3_conther.experiments import study as studies
 from sb3_conther.experiments.runs import PAPER_VARIANTS, VARIANTS
+from sb3_conther.protocol.checkpoint import checked, latest_checkpoint
 
 
 def comparison(args: argparse.Namespace, results: Path) -> studies.Study:
@@ -58,6 +59,15 @@ def comparison(args: argparse.Namespace, results: Path) -> studies.Study:
         stop_when_solved=args.stop_when_solved,
         solved_success=args.solved_success,
     )
+
+
+def resumes_from(folder: Path) -> int:
+    """
+    The epoch the same command continues the run in ``folder`` from: its newest whole checkpoint's. A run stopped
+    while it wrote a checkpoint has that epoch's row in epochs.csv already, and continues from the one before.
+    """
+    latest = latest_checkpoint(folder / "checkpoints", verbose=0)
+    return checked(latest) if latest is not None else studies.epochs_done(folder)
 
 
 class _Expression(str):
@@ -116,7 +126,7 @@ def _train(study: studies.Study, cells: list[studies.Cell], args: argparse.Names
         for cell in cells:
             folder = study.run_folder(args.out.parent, cell)
             if not study.finished(folder, cell.epochs):
-                print(f"interrupted: {cell.variant} seed {cell.seed} at epoch {studies.epochs_done(folder)} of {cell.epochs}")
+                print(f"interrupted: {cell.variant} seed {cell.seed} at epoch {resumes_from(folder)} of {cell.epochs}")
         again = "the same make command" if "MAKELEVEL" in os.environ else "the same command"
         print(f"{again} continues from there: {shlex.join(['python', '-m', 'sb3_conther.compare', *args.command_line])}")
         raise SystemExit(130) from None
