@@ -5,7 +5,7 @@ This package imports neither torch, Stable-Baselines3 nor gymnasium, so that a r
 needs only ``numpy`` and ``onnxruntime`` (``pip install 'sb3-conther[deploy]'`` brings both; the package
 itself is pure Python). ``python -m sb3_conther.deploy export`` writes the two files it reads: the
 deterministic actor as ONNX, and beside it a JSON :class:`Layout` (the window's settings, the input
-names and shapes, the action bounds, the observation normalisation if the model trained with one).
+names and shapes, the action bounds, the observation normalisation if the model trained with one)::
 
     controller = ContextController.from_onnx("policy.onnx")
     controller.reset()
@@ -175,24 +175,30 @@ class ContextWindow:
         taken = np.zeros(self.layout.action_dim, dtype) if action is None else np.asarray(action, dtype).reshape(-1)
         return {**obs, "observation": np.concatenate([obs["observation"], taken])}
 
-    def _current(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def _current(self, obs: dict[str, np.ndarray], copy: bool) -> dict[str, np.ndarray]:
         if not self.layout.windowed:
             return {key: np.asarray(obs[key], self._dtypes[key]) for key in self.layout.keys}
         return {
-            key: self._windows[key].copy() if key in self.windowed_keys else np.asarray(obs[key], self._dtypes[key])
+            key: (self._windows[key].copy() if copy else self._windows[key])
+            if key in self.windowed_keys
+            else np.asarray(obs[key], self._dtypes[key])
             for key in self.layout.keys
         }
 
-    def reset(self, obs: Mapping[str, Any]) -> dict[str, np.ndarray]:
-        """The first step's inputs: every window filled with it (and no action taken yet)."""
+    def reset(self, obs: Mapping[str, Any], copy: bool = True) -> dict[str, np.ndarray]:
+        """
+        The first step's inputs: every window filled with it (and no action taken yet).
+
+        :param copy: Return copies of the windows (False: the windows themselves, valid until the next step).
+        """
         step = self._with_action(self._checked(obs), None)
         self._windows = {
             key: np.repeat(np.asarray(step[key], self._dtypes[key])[None], self.layout.context_len + 1, axis=0)
             for key in self.windowed_keys
         }
-        return self._current(step)
+        return self._current(step, copy)
 
-    def step(self, obs: Mapping[str, Any], action: np.ndarray) -> dict[str, np.ndarray]:
+    def step(self, obs: Mapping[str, Any], action: np.ndarray, copy: bool = True) -> dict[str, np.ndarray]:
         """The inputs after ``action`` (in the env's units) led to ``obs``: each window moves on by one step."""
         if not self._windows:
             raise RuntimeError("ContextWindow.step() before reset(): start each episode with reset(first observation)")
@@ -200,7 +206,7 @@ class ContextWindow:
         for key, window in self._windows.items():
             window[:-1] = window[1:]
             window[-1] = step[key]
-        return self._current(step)
+        return self._current(step, copy)
 
 
 def normalize(layout: Layout, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -301,7 +307,8 @@ class ContextController:
 
     def act(self, obs: Mapping[str, Any]) -> np.ndarray:
         """The action for this tick's raw observation, in the env's units (what ``env.step`` takes)."""
-        inputs = self.window.reset(obs) if self._last is None else self.window.step(obs, self._last)
+        # The windows themselves, not copies: the policy reads them before the next tick moves them.
+        inputs = self.window.reset(obs, copy=False) if self._last is None else self.window.step(obs, self._last, copy=False)
         batch = {key: value[None] for key, value in inputs.items()}
         raw = np.asarray(self._act(batch))
         if raw.shape[-1] != self.layout.action_dim:

@@ -1,5 +1,5 @@
 """
-A trained model on a control loop: ONNX export, the streaming controller on torch, and a real-time rehearsal.
+A trained model on a control loop: ONNX export, the streaming controller on torch, and a real-time rehearsal::
 
     python -m sb3_conther.deploy export MODEL --out policy.onnx     # policy.onnx + policy.json
     python -m sb3_conther.deploy run --model policy.onnx --env UR3Reach-v0 --rate 125
@@ -387,7 +387,8 @@ def _run_command(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m sb3_conther.deploy", description=__doc__.split("\n\n")[0])
+    description = "A trained model on a control loop: ONNX export and a real-time rehearsal against the simulated arm."
+    parser = argparse.ArgumentParser(prog="python -m sb3_conther.deploy", description=description)
     commands = parser.add_subparsers(dest="command", required=True)
     exporting = commands.add_parser("export", help="the deterministic actor as ONNX, with its JSON layout beside it")
     exporting.add_argument("model", help="a saved zip, or an RL Zoo run folder")

@@ -128,6 +128,28 @@ def test_the_controller_on_torch_gives_predicts_actions_bit_for_bit(models: dict
     assert np.ptp(expected) > 0.1  # the actions vary: a constant policy would prove little
 
 
+@pytest.mark.parametrize("k, past_actions", [(6, True), (6, False), (0, False)])
+def test_the_streaming_window_is_the_wrappers_step_for_step(k: int, past_actions: bool) -> None:
+    """ContextWindow from the raw observations and the actions taken equals ContextWindowWrapper's windows exactly."""
+    from conther_runtime import ContextWindow
+
+    env, raw = wrapped("UR3Reach-v0", {"action_delay": 2}, k, past_actions)
+    obs, _ = env.reset(seed=7)
+    model = CONTHER("ContextTransformerPolicy", env, replay_buffer_class=ContextHerReplayBuffer, buffer_size=10)
+    window = ContextWindow(deploy.layout_of(model))
+    got = window.reset(raw.seen[-1])
+    rng = np.random.default_rng(0)
+    for step in range(12):
+        assert got.keys() == obs.keys()
+        for key in obs:
+            assert got[key].dtype == obs[key].dtype and np.array_equal(got[key], obs[key]), (step, key)
+        action = rng.uniform(-1, 1, 6).astype(np.float32)
+        obs, *_ = env.step(action)
+        got = window.step(raw.seen[-1], action)
+    if past_actions:  # the last action taken sits at the end of the last step's observation
+        assert np.array_equal(got["observation"][-1, -6:], action.astype(np.float64))
+
+
 def test_the_settings_come_from_the_saved_model(models: dict[str, Path]) -> None:
     # A zip alone (no RL Zoo config beside it): the window's settings are in its saved observation space.
     layout = deploy.layout_of(deploy.load(models["past_actions_delay2"])[0])
