@@ -1,9 +1,9 @@
 """
 A trained sb3_conther policy on a control loop, one tick at a time, with numpy and ONNX Runtime only.
 
-This package imports neither torch, Stable-Baselines3 nor gymnasium, so that a robot's control computer
-needs only ``numpy`` and ``onnxruntime`` (``pip install 'sb3-conther[deploy]'`` brings both; the package
-itself is pure Python). ``python -m sb3_conther.deploy export`` writes the two files it reads: the
+This package imports neither torch, Stable-Baselines3 nor gymnasium: a robot's control computer needs this
+one pure-Python folder (copy it) with ``pip install numpy onnxruntime``, not sb3_conther and its
+dependencies. On the training machine ``pip install 'sb3-conther[deploy]'`` adds the exporter's packages. ``python -m sb3_conther.deploy export`` writes the two files it reads: the
 deterministic actor as ONNX, and beside it a JSON :class:`Layout` (the window's settings, the input
 names and shapes, the action bounds, the observation normalisation if the model trained with one)::
 
@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ContextController", "ContextWindow", "Layout", "LayoutError", "OnnxActor", "layout_path"]
+__all__ = ["ContextController", "ContextWindow", "Layout", "LayoutError", "Normalization", "OnnxActor", "layout_path"]
 
 #: The JSON layout's format; a reader refuses another.
 LAYOUT_FORMAT = 1
@@ -56,6 +56,7 @@ class Layout:
     :param input_dtypes: Per key, the numpy dtype of the policy's input (the env's observation dtype).
     :param action_low: The action space's lower bounds: the actor's [-1, 1] maps linearly onto [low, high].
     :param action_high: The action space's upper bounds.
+    :param action_dtype: The action space's dtype, in which SB3's ``predict`` scales the actor's output.
     :param normalization: Per key, VecNormalize's running ``mean`` and ``var`` (nested lists of the input's
         shape), with ``clip`` and ``epsilon``; None without normalisation.
     :param source: Where the layout came from (the model's path), for messages.
@@ -71,6 +72,7 @@ class Layout:
     action_low: tuple[float, ...]
     action_high: tuple[float, ...]
     normalization: Mapping[str, Any] | None = None
+    action_dtype: str = "float32"
     source: str = ""
 
     @property
@@ -95,7 +97,7 @@ class Layout:
                 f"takes {LAYOUT_FORMAT}: export the model again with this version's `python -m sb3_conther.deploy export`."
             )
         names = {field.name for field in dataclasses.fields(cls)}
-        missing = sorted(names - set(data) - {"normalization", "source"})
+        missing = sorted(names - set(data) - {"normalization", "source", "action_dtype"})
         if missing:
             raise LayoutError(f"{where} lacks {missing}; export the model again.")
         data = {key: value for key, value in data.items() if key in names}
@@ -113,6 +115,14 @@ class Layout:
                 raise LayoutError(f"{self.source}: {mapping} names {names}, the inputs {list(self.keys)}")
         if len(self.action_low) != len(self.action_high):
             raise LayoutError(f"{self.source}: action_low and action_high differ in length")
+        for key, stats in ((self.normalization or {}).get("keys") or {}).items():
+            for name in ("mean", "var"):
+                shape = np.shape(stats[name])
+                if key not in self.input_shapes or shape != tuple(self.input_shapes[key]):
+                    raise LayoutError(
+                        f"{self.source}: the normalisation's {name} of {key!r} has shape {shape}, the input "
+                        f"{tuple(self.input_shapes.get(key, ()))}"
+                    )
         for key in self.keys:
             raw = self.raw_shapes[key]
             step = (raw[0] + (self.action_dim if self.past_actions and key == "observation" else 0),)
@@ -209,17 +219,30 @@ class ContextWindow:
         return self._current(step, copy)
 
 
-def normalize(layout: Layout, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """VecNormalize's ``normalize_obs`` of the policy's inputs, as it stood when the model was saved."""
-    norm = layout.normalization
-    if not norm:
-        return inputs
-    out = dict(inputs)
-    for key, stats in norm["keys"].items():
-        mean, var = np.asarray(stats["mean"], np.float64), np.asarray(stats["var"], np.float64)
-        clip = float(norm["clip"])
-        out[key] = np.clip((inputs[key] - mean) / np.sqrt(var + float(norm["epsilon"])), -clip, clip).astype(np.float32)
-    return out
+class Normalization:
+    """
+    VecNormalize's ``normalize_obs`` of the policy's inputs, with the statistics it had when the model was saved.
+
+    The same operations in the same dtypes as Stable-Baselines3's ``VecNormalize._normalize_obs``: the result is
+    the same to the bit.
+    """
+
+    def __init__(self, layout: Layout) -> None:
+        norm = layout.normalization or {}
+        self.clip = float(norm.get("clip", 0.0))
+        self.epsilon = float(norm.get("epsilon", 0.0))
+        self.stats = {
+            key: (np.asarray(stats["mean"], np.float64), np.asarray(stats["var"], np.float64))
+            for key, stats in (norm.get("keys") or {}).items()
+        }
+
+    def __call__(self, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if not self.stats:
+            return inputs
+        out = dict(inputs)
+        for key, (mean, var) in self.stats.items():
+            out[key] = np.clip((inputs[key] - mean) / np.sqrt(var + self.epsilon), -self.clip, self.clip).astype(np.float32)
+        return out
 
 
 class OnnxActor:
@@ -256,6 +279,9 @@ class OnnxActor:
                 "the two files come from different exports; export the model again"
             )
         self._inputs = tuple(key for key in layout.keys if key in graph)
+        # What each input is fed as: the graph's declared type (a normalised input arrives as float32, as SB3 gives it).
+        types = {"tensor(double)": np.float64, "tensor(float)": np.float32}
+        self._dtypes = {key: types.get(graph[key].type) for key in self._inputs}
         for key in self._inputs:
             shape = tuple(graph[key].shape[1:])  # the batch axis first, named or 1
             if shape != tuple(layout.input_shapes[key]):
@@ -271,7 +297,8 @@ class OnnxActor:
             )
 
     def __call__(self, inputs: Mapping[str, np.ndarray]) -> np.ndarray:
-        return self.session.run([self._output], {key: np.asarray(inputs[key]) for key in self._inputs})[0]
+        feed = {key: np.asarray(inputs[key], self._dtypes[key]) for key in self._inputs}
+        return self.session.run([self._output], feed)[0]
 
 
 class ContextController:
@@ -290,15 +317,16 @@ class ContextController:
         self.layout = layout
         self._act = act
         self._scaled = scaled
-        self._low = np.asarray(layout.action_low, np.float32)
-        self._high = np.asarray(layout.action_high, np.float32)
+        self._low = np.asarray(layout.action_low, layout.action_dtype)
+        self._high = np.asarray(layout.action_high, layout.action_dtype)
         self._last: np.ndarray | None = None
 
     @classmethod
     def from_onnx(cls, path: str | Path, threads: int = 1) -> ContextController:
         """The controller on the exported actor ``path`` (and its JSON layout), with ONNX Runtime alone."""
         actor = OnnxActor(path, threads)
-        return cls(actor.layout, lambda inputs: actor(normalize(actor.layout, inputs)))
+        normalize = Normalization(actor.layout)
+        return cls(actor.layout, lambda inputs: actor(normalize(inputs)))
 
     def reset(self) -> None:
         """Start an episode: the next observation fills the window."""
@@ -315,7 +343,7 @@ class ContextController:
             raise RuntimeError(f"the policy gave an action of shape {raw.shape}; the layout has {self.layout.action_dim}")
         if self._scaled:
             action = raw.reshape(-1, self.layout.action_dim)[0]
-        else:  # SB3's unscale_action, in the actor's float32
+        else:  # SB3's unscale_action of the actor's float32 output, with the bounds in the action space's dtype
             scaled = raw.reshape(-1, self.layout.action_dim)[0].astype(np.float32)
             action = self._low + (0.5 * (scaled + 1.0) * (self._high - self._low))
         self._last = action

@@ -7,9 +7,9 @@ A trained model on a control loop: ONNX export, the streaming controller on torc
 ``MODEL`` is a saved zip, or an RL Zoo run folder (its ``<env>.zip``, ``config.yml`` and ``vecnormalize.pkl``).
 The window's settings come from the model: ``ContextWindowWrapper`` saves ``context_len`` and
 ``past_actions`` in the observation space SB3 stores with the model; for a model saved before that
-(sb3_conther 0.4.0 and older) from the run folder's ``config.yml``, else K from the window's length and
-``past_actions`` from ``--past-actions``. The torch-free side, for the control computer, is
-:mod:`conther_runtime`.
+(sb3_conther 0.3.x, and 0.4.0 development builds before this module) K from the window's length and
+``past_actions`` from the run folder's ``config.yml``, else from ``--past-actions`` / ``--no-past-actions``.
+The torch-free side, for the control computer, is :mod:`conther_runtime`.
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ import sys
 import time
 import warnings
 import zipfile
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -39,11 +38,12 @@ from stable_baselines3 import SAC, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_zip_file
+from stable_baselines3.common.vec_env import VecNormalize
 from stable_baselines3.sac.policies import SACPolicy
 from stable_baselines3.td3.policies import TD3Policy
 
 import conther_envs  # noqa: F401  (registers the UR3 tasks that run rehearses on)
-from conther_runtime import CURRENT_ONLY, ContextController, Layout, LayoutError, layout_path, normalize, percentiles
+from conther_runtime import CURRENT_ONLY, ContextController, Layout, LayoutError, Normalization, layout_path, percentiles
 from sb3_conther.conther import CONTHER
 from sb3_conther.core.wrappers import window_len_of
 
@@ -53,21 +53,36 @@ __all__ = ["controller", "export", "layout_of", "load", "run"]
 NO_BUFFER: dict[str, Any] = {"replay_buffer_class": None, "replay_buffer_kwargs": {}}
 
 
+def _settings_folder(run: Path) -> Path | None:
+    """An RL Zoo run's settings folder: ``<run>/<env>/`` with config.yml (and vecnormalize.pkl), if there is one."""
+    found = sorted(folder for folder in run.iterdir() if (folder / "config.yml").is_file()) if run.is_dir() else []
+    return found[0] if len(found) == 1 else None
+
+
 def _model_files(model: str | Path) -> tuple[Path, Path | None]:
-    """The zip of ``model`` (a zip, or an RL Zoo run folder) and the run folder's ``<env>`` settings folder if any."""
+    """
+    The zip of ``model`` (a zip, or an RL Zoo run folder) and its run's settings folder if any.
+
+    RL Zoo writes ``<run>/<env>.zip`` (the final model), ``<run>/best_model.zip`` and ``rl_model_*_steps.zip``
+    beside ``<run>/<env>/config.yml`` and ``vecnormalize.pkl``: a run folder gives its final model, any of its
+    zips the same settings.
+    """
     path = Path(model)
     if path.is_dir():
+        settings = _settings_folder(path)
+        final = path / f"{settings.name}.zip" if settings is not None else None
         zips = sorted(z for z in path.glob("*.zip") if zipfile.is_zipfile(z))
+        if final is not None and final in zips:
+            return final, settings
         if len(zips) != 1:
             raise ValueError(
-                f"{path} holds {len(zips)} model zips ({[z.name for z in zips]}); give the zip itself, or an RL Zoo run "
-                "folder with one <env>.zip"
+                f"{path} holds {len(zips)} model zips ({[z.name for z in zips]}) and no RL Zoo <env>/config.yml that "
+                "names the final one: give the zip itself"
             )
-        path = zips[0]
-    elif not path.is_file():
+        return zips[0], settings
+    if not path.is_file():
         raise FileNotFoundError(f"no model at {path}: give a saved zip or an RL Zoo run folder")
-    settings = path.parent / path.stem  # RL Zoo: <run>/<env>.zip beside <run>/<env>/config.yml
-    return path, settings if (settings / "config.yml").is_file() else None
+    return path, _settings_folder(path.parent)
 
 
 def load(model: str | Path) -> tuple[BaseAlgorithm, Path, Path | None]:
@@ -105,22 +120,44 @@ def _zoo_window(settings: Path | None) -> dict[str, Any] | None:
     return None
 
 
-def _normalization(settings: Path | None, space: spaces.Dict) -> dict[str, Any] | None:
-    """VecNormalize's observation statistics of an RL Zoo run (its vecnormalize.pkl), as :class:`Layout` keeps them."""
-    if settings is None or not (settings / "vecnormalize.pkl").is_file():
-        return None
-    with open(settings / "vecnormalize.pkl", "rb") as file:
-        normalizer = pickle.load(file)
+def _statistics(normalizer: VecNormalize, space: spaces.Dict) -> dict[str, Any] | None:
+    """A VecNormalize's observation statistics, as :class:`Layout` keeps them (None if it leaves them raw)."""
     if not normalizer.norm_obs:
         return None
+    if not isinstance(normalizer.obs_rms, dict):
+        raise ValueError("the model's VecNormalize keeps one statistic for the whole observation; deploy takes Dict ones")
     keys = normalizer.norm_obs_keys or list(space.spaces)
     return {
         "clip": float(normalizer.clip_obs),
         "epsilon": float(normalizer.epsilon),
         "keys": {
-            key: {"mean": normalizer.obs_rms[key].mean.tolist(), "var": normalizer.obs_rms[key].var.tolist()} for key in keys
+            key: {"mean": rms.mean.tolist(), "var": rms.var.tolist()} for key, rms in normalizer.obs_rms.items() if key in keys
         },
     }
+
+
+def _normalization(model: BaseAlgorithm, settings: Path | None, source: str) -> dict[str, Any] | None:
+    """
+    The observation statistics the model was trained under: its own VecNormalize if it has one, else its RL Zoo
+    run's vecnormalize.pkl; a run whose config.yml asks for ``normalize`` without the file is refused.
+    """
+    space = model.observation_space
+    assert isinstance(space, spaces.Dict)
+    own = model.get_vec_normalize_env()
+    if own is not None:
+        return _statistics(own, space)
+    if settings is None:
+        return None
+    if (settings / "vecnormalize.pkl").is_file():
+        with open(settings / "vecnormalize.pkl", "rb") as file:
+            return _statistics(pickle.load(file), space)
+    config = dict(yaml.load((settings / "config.yml").read_text(), Loader=yaml.UnsafeLoader))
+    if config.get("normalize") not in (None, False, "false", "False"):
+        raise ValueError(
+            f"{source}: its run trained with normalize ({settings / 'config.yml'}) but {settings / 'vecnormalize.pkl'} "
+            "is missing; without its statistics the policy would read unnormalised observations"
+        )
+    return None
 
 
 def layout_of(
@@ -133,25 +170,32 @@ def layout_of(
     :param past_actions: For a model that saved no window settings and has no config: whether it trained with
         ``past_actions=True`` (None: False). A model that saved them rejects a contradicting value.
     """
+    source = source or "the model"
     space = model.observation_space
     if not isinstance(space, spaces.Dict) or not all(isinstance(sub, spaces.Box) for sub in space.spaces.values()):
         raise ValueError(
-            f"{source or 'the model'} reads {space}; deploy takes goal-env Dict observations of Box spaces "
+            f"{source} reads {space}; deploy takes goal-env Dict observations of Box spaces "
             "(a ContextWindowWrapper window or one step)"
         )
     if not isinstance(model.action_space, spaces.Box):
-        raise ValueError(f"{source or 'the model'} acts in {model.action_space}; deploy takes Box actions")
+        raise ValueError(f"{source} acts in {model.action_space}; deploy takes Box actions")
     window_len = window_len_of(space)
     saved = getattr(space, "past_actions", None)
     config = _zoo_window(settings)
     if saved is not None:
         if past_actions is not None and past_actions != saved:
-            raise ValueError(f"{source or 'the model'} trained with past_actions={saved}; drop --past-actions or match it")
+            raise ValueError(f"{source} trained with past_actions={saved}; drop --past-actions or match it")
         with_actions = bool(saved)
     elif config is not None:
         with_actions = bool(config["past_actions"])
-    else:
+    elif past_actions is not None or window_len is None:
         with_actions = bool(past_actions)
+    else:
+        raise ValueError(
+            f"{source} was saved before sb3_conther recorded its window's settings in the model, and no RL Zoo "
+            "config.yml beside it says them: say whether it trained with ContextWindowWrapper(past_actions=True) "
+            "(--past-actions or --no-past-actions; past_actions= in Python)"
+        )
     action_dim = int(model.action_space.shape[0])
     raw_shapes, input_shapes = {}, {}
     for key, sub in space.spaces.items():
@@ -160,7 +204,7 @@ def layout_of(
         step = shape[1:] if window_len is not None and key != CURRENT_ONLY else shape
         if key == "observation" and with_actions:
             if step[0] <= action_dim:
-                raise ValueError(f"{source}: an observation of {step[0]} cannot end with {action_dim} past actions")
+                raise ValueError(f"{source}: an observation of {step[0]} values cannot end with {action_dim} past actions")
             step = (step[0] - action_dim,)
         raw_shapes[key] = step
     layout = Layout(
@@ -173,7 +217,8 @@ def layout_of(
         input_dtypes={key: str(sub.dtype) for key, sub in space.spaces.items()},
         action_low=tuple(float(x) for x in model.action_space.low),
         action_high=tuple(float(x) for x in model.action_space.high),
-        normalization=_normalization(settings, space),
+        normalization=_normalization(model, settings, source),
+        action_dtype=str(model.action_space.dtype),
         source=source,
     )
     if with_actions and not layout.windowed:
@@ -273,15 +318,10 @@ def controller(model: str | Path | BaseAlgorithm, past_actions: bool | None = No
         loaded, path, settings = load(model)
         source = str(path)
     layout = layout_of(loaded, settings, past_actions, source=source)
-    if layout.normalization:
+    normalize = Normalization(layout)
 
-        def act(inputs: dict[str, np.ndarray]) -> np.ndarray:
-            return loaded.policy.predict(normalize(layout, inputs), deterministic=True)[0]
-
-    else:
-
-        def act(inputs: dict[str, np.ndarray]) -> np.ndarray:
-            return loaded.policy.predict(inputs, deterministic=True)[0]
+    def act(inputs: dict[str, np.ndarray]) -> np.ndarray:
+        return loaded.policy.predict(normalize(inputs), deterministic=True)[0]
 
     return ContextController(layout, act, scaled=True)
 
@@ -309,46 +349,47 @@ def run(
     episodes: int = 5,
     seed: int = 0,
     pace: bool = True,
-    on_tick: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """
-    Rehearse ``control`` on ``env`` at ``rate`` ticks a second of wall-clock time: each tick reads the raw
-    observation, asks the controller for an action and steps the simulated arm with it, then waits for the next
-    tick. The controller's latency counts against the tick's budget (1 / rate); the simulated step stands in for
-    the arm's I/O and is timed apart.
+    Rehearse ``control`` on ``env`` in real time, under a servo loop of ``rate`` ticks a second.
+
+    The policy acts once an env step (``env.unwrapped.dt``: 40 ms, 25 Hz, on the UR3 tasks), in the first tick
+    of the step; the action is then held for the step's other ticks, as a UR controller holds a ``speedj``.
+    Each policy tick reads the raw observation, asks the controller for an action and steps the simulated arm;
+    the controller's time counts against the tick's budget (1 / rate: a miss when it takes longer), the
+    simulated step stands in for the arm's I/O and is timed apart. ``pace=False`` runs as fast as it can.
     """
     period = 1.0 / rate
-    act_s, step_s, misses, successes, ticks = [], [], 0, [], 0
+    ticks_per_step = max(1, round(float(getattr(env.unwrapped, "dt", period)) / period))
+    act_s, step_s, misses, successes, steps = [], [], 0, [], 0
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
         control.reset()
         done, info = False, dict[str, Any]()
         deadline = time.perf_counter()
         while not done:
-            deadline += period
             start = time.perf_counter()
             action = control.act(obs)
             acted = time.perf_counter()
             obs, _, terminated, truncated, info = env.step(action)
-            stepped = time.perf_counter()
             act_s.append(acted - start)
-            step_s.append(stepped - acted)
+            step_s.append(time.perf_counter() - acted)
             misses += int(acted - start > period)
-            done = terminated or truncated
-            ticks += 1
-            if on_tick is not None:
-                on_tick(ticks)
-            if pace:
+            done, steps = terminated or truncated, steps + 1
+            if pace:  # the step's other ticks hold the action
+                deadline += ticks_per_step * period
                 wait = deadline - time.perf_counter()
                 if wait > 0:
                     time.sleep(wait)
                 else:
-                    deadline = time.perf_counter()  # late: the next tick starts now, not in a burst
+                    deadline = time.perf_counter()  # late: the next step starts now, not in a burst
         successes.append(float(info.get("is_success", 0.0)))
     return {
-        "ticks": ticks,
         "rate": rate,
         "budget_ms": 1e3 * period,
+        "ticks_per_step": ticks_per_step,
+        "policy_steps": steps,
+        "ticks": steps * ticks_per_step,
         "controller_ms": percentiles(np.array(act_s)),
         "env_step_ms": percentiles(np.array(step_s)),
         "deadline_misses": misses,
@@ -370,14 +411,15 @@ def _run_command(args: argparse.Namespace) -> int:
     layout = control.layout
     print(
         f"{args.model} on {backend}: K={layout.context_len}, past_actions={layout.past_actions}, "
-        f"{args.episodes} episodes of {args.env} at {args.rate:g} Hz ({1e3 / args.rate:.1f} ms a tick)",
+        f"{args.episodes} episodes of {args.env} under a {args.rate:g} Hz loop ({1e3 / args.rate:.1f} ms a tick)",
         flush=True,
     )
     result = run(control, env, args.rate, args.episodes, args.seed, pace=not args.no_pace)
     c, e = result["controller_ms"], result["env_step_ms"]
     print(
-        f"controller per tick: p50 {c['p50']:.3f} ms, p99 {c['p99']:.3f} ms, max {c['max']:.3f} ms "
-        f"(budget {result['budget_ms']:.1f} ms); deadline misses {result['deadline_misses']} of {result['ticks']}"
+        f"the policy once every {result['ticks_per_step']} ticks ({result['policy_steps']} of {result['ticks']} ticks); "
+        f"controller: p50 {c['p50']:.3f} ms, p99 {c['p99']:.3f} ms, max {c['max']:.3f} ms against the tick's "
+        f"{result['budget_ms']:.1f} ms; deadline misses {result['deadline_misses']} of {result['policy_steps']}"
     )
     print(f"simulated arm step: p50 {e['p50']:.3f} ms, p99 {e['p99']:.3f} ms (stands in for the arm's I/O)")
     print(f"final-step success: {result['final_success']:.2f} over {result['episodes']} episodes")
@@ -399,7 +441,9 @@ def main(argv: list[str] | None = None) -> int:
     running.add_argument("--model", required=True, help="an exported .onnx (ONNX Runtime), or a zip / run folder (torch)")
     running.add_argument("--env", required=True, help="the task, e.g. UR3Reach-v0")
     running.add_argument("--env-kwargs", nargs="*", metavar="KEY:VALUE", help="the task's settings, as rl_zoo3's")
-    running.add_argument("--rate", type=float, default=125.0, help="ticks a second (125: UR CB3, 500: e-Series)")
+    running.add_argument(
+        "--rate", type=float, default=125.0, help="the servo loop's ticks a second (125: UR CB3, 500: e-Series)"
+    )
     running.add_argument("--episodes", type=int, default=5)
     running.add_argument("--seed", type=int, default=0)
     running.add_argument("--no-pace", action="store_true", help="tick as fast as possible (latency only)")
@@ -409,8 +453,8 @@ def main(argv: list[str] | None = None) -> int:
             "--past-actions",
             action=argparse.BooleanOptionalAction,
             default=None,
-            help="only for a model of sb3_conther 0.4.0 or older without its run's config.yml: it trained with "
-            "ContextWindowWrapper(past_actions=True)",
+            help="only for a windowed model saved before sb3_conther recorded its window's settings (0.3.x), without "
+            "its run's config.yml: whether it trained with ContextWindowWrapper(past_actions=True)",
         )
     args = parser.parse_args(argv)
     try:

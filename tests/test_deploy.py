@@ -19,6 +19,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+import yaml
 from stable_baselines3 import SAC, TD3
 
 import conther_envs  # noqa: F401  (registers the UR3 tasks)
@@ -146,6 +147,8 @@ def test_the_streaming_window_is_the_wrappers_step_for_step(k: int, past_actions
         action = rng.uniform(-1, 1, 6).astype(np.float32)
         obs, *_ = env.step(action)
         got = window.step(raw.seen[-1], action)
+    for key in obs:
+        assert np.array_equal(got[key], obs[key]), key
     if past_actions:  # the last action taken sits at the end of the last step's observation
         assert np.array_equal(got["observation"][-1, -6:], action.astype(np.float64))
 
@@ -159,6 +162,66 @@ def test_the_settings_come_from_the_saved_model(models: dict[str, Path]) -> None
     assert (one.context_len, one.past_actions, one.windowed) == (0, False, False)
     assert one.input_shapes == {"achieved_goal": (3,), "desired_goal": (3,), "observation": (63,)}
     assert deploy.layout_of(deploy.load(models["window_of_one"])[0]).input_shapes["desired_goal"] == (1, 3)
+
+
+def test_a_model_saved_before_the_window_settings_were_recorded_needs_past_actions_said() -> None:
+    """A 0.4.0 development zip (K=3, no settings in its space, no RL Zoo config beside it): refused until told."""
+    legacy = ROOT / "tests" / "data" / "legacy" / "conther_0.4.0_reach_k3.zip"
+    model = deploy.load(legacy)[0]
+    with pytest.raises(ValueError, match=r"saved before sb3_conther recorded its window's settings .* --no-past-actions"):
+        deploy.layout_of(model)
+    layout = deploy.layout_of(model, past_actions=False)
+    assert (layout.context_len, layout.past_actions) == (3, False)
+
+
+def test_a_normalised_tqc_run_folder_gives_predicts_actions_on_torch_and_onnx(tmp_path: Path) -> None:
+    """
+    TQC's context policy trained under VecNormalize, saved as RL Zoo saves a run (<run>/<env>.zip beside
+    <run>/<env>/config.yml and vecnormalize.pkl): the controller normalises as VecNormalize does.
+    """
+    from sb3_contrib import TQC
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    venv = VecNormalize(
+        DummyVecEnv([lambda: ContextWindowWrapper(gym.make("UR3Reach-v0"), context_len=2)]), norm_reward=False, clip_obs=5.0
+    )
+    model = TQC(
+        "ContextTransformerPolicy", venv, replay_buffer_class=ContextHerReplayBuffer, buffer_size=300, learning_starts=200,
+        policy_kwargs=dict(SMALL, n_quantiles=5), seed=1, device="cpu",
+    )  # fmt: skip
+    model.learn(240)  # the statistics move and a few gradient steps change the actor
+    run = tmp_path / "run"
+    (run / "UR3Reach-v0").mkdir(parents=True)
+    model.save(run / "UR3Reach-v0.zip")
+    model.save(run / "best_model.zip")  # RL Zoo's other zips: the folder still gives its final model
+    venv.save(str(run / "UR3Reach-v0" / "vecnormalize.pkl"))
+    config = {"env_wrapper": [{"sb3_conther.ContextWindowWrapper": {"context_len": 2}}], "normalize": True}
+    (run / "UR3Reach-v0" / "config.yml").write_text(yaml.safe_dump(config))
+    # predict as RL Zoo's enjoy does: the wrapper's window, normalised with the saved statistics.
+    env, raw = wrapped("UR3Reach-v0", {}, 2, False)
+    obs, _ = env.reset(seed=SEEDS)
+    expected = []
+    for _ in range(50):
+        expected.append(model.predict(venv.normalize_obs(obs), deterministic=True)[0])
+        obs, *_ = env.step(expected[-1])
+    seen = raw.seen[:-1]
+    on_torch, on_onnx = deploy.controller(run), None
+    onnx_path, json_path = deploy.export(run / "best_model.zip", tmp_path / "tqc.onnx")
+    assert json.loads(json_path.read_text())["normalization"]["clip"] == 5.0
+    on_onnx = ContextController.from_onnx(onnx_path)
+    in_memory = deploy.controller(model)  # its own VecNormalize
+    for control in (on_torch, on_onnx, in_memory):
+        control.reset()
+    got = {
+        name: np.array([c.act(o) for o in seen]) for name, c in (("torch", on_torch), ("onnx", on_onnx), ("memory", in_memory))
+    }
+    np.testing.assert_array_equal(got["torch"], np.array(expected))
+    np.testing.assert_array_equal(got["memory"], np.array(expected))
+    np.testing.assert_allclose(got["onnx"], np.array(expected), atol=1e-5, rtol=0)
+    # Statistics lost: refused, not run unnormalised.
+    (run / "UR3Reach-v0" / "vecnormalize.pkl").unlink()
+    with pytest.raises(ValueError, match=r"trained with normalize .*vecnormalize.pkl is missing"):
+        deploy.controller(run)
 
 
 ONNX_CHECK = textwrap.dedent(
@@ -270,8 +333,12 @@ def test_a_bad_observation_says_what_the_model_reads(models: dict[str, Path]) ->
         control.act({**obs, "observation": np.repeat(obs["observation"][None], 7, axis=0)})
     with pytest.raises(ValueError, match="holds a NaN"):
         control.act({**obs, "desired_goal": np.full(3, np.nan)})
-    # Nothing was lost: the first good observation starts the episode.
+    # Nothing was lost: the first good observation starts the episode, and a bad one later leaves the window as it was.
     assert control.act(obs).shape == (6,)
+    before = {key: window.copy() for key, window in control.window._windows.items()}
+    with pytest.raises(ValueError, match="the observation lacks"):
+        control.act({"observation": obs["observation"]})
+    assert all(np.array_equal(control.window._windows[key], before[key]) for key in before)
 
 
 def test_a_model_without_goal_observations_is_refused(tmp_path: Path) -> None:
@@ -334,7 +401,8 @@ def test_the_command_line_exports_and_rehearses(models: dict[str, Path], tmp_pat
     assert done.returncode == 0, done.stderr[-2000:]
     assert "deadline misses" in done.stdout and "final-step success" in done.stdout
     figures = json.loads(report.read_text())
-    assert figures["ticks"] == 50 and figures["budget_ms"] == 8.0
+    # 50 policy steps of 40 ms, each 5 ticks of a 125 Hz loop, in real time (2 s).
+    assert (figures["policy_steps"], figures["ticks_per_step"], figures["ticks"], figures["budget_ms"]) == (50, 5, 250, 8.0)
     assert 0 < figures["controller_ms"]["p50"] <= figures["controller_ms"]["p99"] <= figures["controller_ms"]["max"]
     bad = subprocess.run(
         [sys.executable, "-m", "sb3_conther.deploy", "export", str(tmp_path / "missing.zip"), "--out", str(out)],

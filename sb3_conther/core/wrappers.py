@@ -42,23 +42,6 @@ def window_len_of(observation_space: spaces.Space) -> int | None:
     return int(desired.shape[0]) if len(desired.shape) == len(achieved.shape) + 1 else None
 
 
-class ContextWindowSpace(spaces.Dict):
-    """
-    :class:`ContextWindowWrapper`'s observation space: a Dict that also records how its windows are built.
-
-    SB3 saves a model's observation space with it, so a saved model keeps ``context_len`` and
-    ``past_actions``, and whoever runs it outside the wrapper (``sb3_conther.deploy``) reads them there. It
-    compares equal to a plain Dict of the same spaces: models saved before it existed load as before.
-    """
-
-    def __init__(
-        self, spaces_: dict[str, spaces.Space], context_len: int, past_actions: bool, seed: int | None = None
-    ) -> None:
-        super().__init__(spaces_, seed=seed)
-        self.context_len = int(context_len)
-        self.past_actions = bool(past_actions)
-
-
 class ContextWindowWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """
     Context window over a goal env (CONTHER, section II-B: the actor reads the last K+1 steps).
@@ -129,7 +112,12 @@ class ContextWindowWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                     f"ContextWindowWrapper needs a one-dimensional Box (or MultiBinary) space under '{key}', got "
                     f"{sub}; it may already be windowed (wrap the raw env once) or be an image (flatten it first)."
                 )
-        self.observation_space = ContextWindowSpace(new_spaces, self.context_len, self.past_actions)
+        self.observation_space = spaces.Dict(new_spaces)
+        # How the windows are built, on the space itself: SB3 saves the space with a model, so a saved model
+        # says them to whoever runs it without the wrapper (sb3_conther.deploy). Plain attributes of a plain
+        # Dict, so that a zip still loads where sb3_conther is not installed.
+        self.observation_space.context_len = self.context_len  # type: ignore[attr-defined]
+        self.observation_space.past_actions = self.past_actions  # type: ignore[attr-defined]
         self._keys = tuple(self.observation_space.spaces)  # the Dict's own (sorted) key order
         self._windows: dict[str, np.ndarray] = {}
 
