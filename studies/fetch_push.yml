@@ -16,6 +16,9 @@ study: fetch_push
 results: docs/results/fetch_push
 eval_episodes: 20
 epochs: 400
+# Every run stops early once its final-step success has held >= 0.9 for 5 epochs in a row.
+stop_when_solved: 5
+solved_success: 0.9
 groups:
   - name: pilot
     task: FetchPush-v4
