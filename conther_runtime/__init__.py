@@ -3,8 +3,9 @@ A trained sb3_conther policy on a control loop, one tick at a time, with numpy a
 
 This package imports neither torch, Stable-Baselines3 nor gymnasium: a robot's control computer needs this
 one pure-Python folder (copy it) with ``pip install numpy onnxruntime``, not sb3_conther and its
-dependencies. On the training machine ``pip install 'sb3-conther[deploy]'`` adds the exporter's packages. ``python -m sb3_conther.deploy export`` writes the two files it reads: the
-deterministic actor as ONNX, and beside it a JSON :class:`Layout` (the window's settings, the input
+dependencies. On the training machine ``pip install 'sb3-conther[deploy]'`` adds the exporter's packages,
+and ``python -m sb3_conther.deploy export`` writes the two files this package reads: the deterministic
+actor as ONNX, and beside it a JSON :class:`Layout` (the window's settings, the input
 names and shapes, the action bounds, the observation normalisation if the model trained with one)::
 
     controller = ContextController.from_onnx("policy.onnx")

@@ -247,17 +247,18 @@ class DeterministicActor(th.nn.Module):
 
 
 def export(
-    model: str | Path, out: str | Path, past_actions: bool | None = None, opset: int = 18, dynamo: bool = False
+    model: str | Path, out: str | Path, past_actions: bool | None = None, opset: int = 18, dynamo: bool = True
 ) -> tuple[Path, Path]:
     """
     Export the deterministic actor of ``model`` to ONNX at ``out``, its :class:`Layout` beside it; check both.
 
     The graph's inputs are named after the model's observation keys, each shaped as ``ContextWindowWrapper``
-    gives it with a batch axis in front (a key the actor does not read, such as ``achieved_goal`` for the
-    context policies, is left out of the graph); its output ``action`` is the actor's, in [-1, 1].
+    gives it with a batch axis in front (the TorchScript exporter leaves out a key the actor does not read, such
+    as ``achieved_goal`` for the context policies); its output ``action`` is the actor's, in [-1, 1].
 
-    :param dynamo: torch's ``torch.export``-based exporter (its default since 2.9, with onnxscript) instead of
-        the TorchScript one, which gives the same graph for these actors in a twentieth of the time.
+    :param dynamo: torch's ``torch.export``-based exporter (its default since 2.9, with onnxscript), whose graph
+        of CONTHER-v1 has a third of the nodes of the TorchScript exporter's and runs about 1.5x faster on ONNX
+        Runtime; False: the TorchScript exporter, which exports in about a twentieth of the time.
     """
     import onnx
 
@@ -272,8 +273,15 @@ def export(
     example = tuple(th.as_tensor(np.stack([space[key].sample(), space[key].sample()])) for key in layout.keys)
     temporary = out.with_name(out.name + ".part")
     inputs = list(layout.keys)
-    with th.no_grad(), warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+    # The exporters' progress lines and notes (onnxscript's optimizer prints to both streams); failures still raise.
+    with (
+        th.no_grad(),
+        warnings.catch_warnings(),
+        contextlib.redirect_stdout(io.StringIO()),
+        contextlib.redirect_stderr(io.StringIO()),
+    ):
         if dynamo:
+            warnings.simplefilter("ignore")  # torch.export's notes on its own internals, nothing a user can act on
             batch = th.export.Dim("batch", min=1, max=4096)
             shapes = (tuple({0: batch} for _ in layout.keys),)
             program = th.onnx.export(
@@ -436,7 +444,12 @@ def main(argv: list[str] | None = None) -> int:
     exporting.add_argument("model", help="a saved zip, or an RL Zoo run folder")
     exporting.add_argument("--out", required=True, type=Path, help="the .onnx file to write (its .json goes beside it)")
     exporting.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
-    exporting.add_argument("--dynamo", action="store_true", help="torch.export's exporter instead of TorchScript's")
+    exporting.add_argument(
+        "--exporter",
+        choices=["dynamo", "torchscript"],
+        default="dynamo",
+        help="torch.export's exporter (default; the faster graph) or TorchScript's (the faster export)",
+    )
     running = commands.add_parser("run", help="rehearse the controller against the simulated arm at wall-clock pace")
     running.add_argument("--model", required=True, help="an exported .onnx (ONNX Runtime), or a zip / run folder (torch)")
     running.add_argument("--env", required=True, help="the task, e.g. UR3Reach-v0")
@@ -459,7 +472,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         if args.command == "export":
-            onnx_path, json_path = export(args.model, args.out, args.past_actions, args.opset, args.dynamo)
+            onnx_path, json_path = export(args.model, args.out, args.past_actions, args.opset, args.exporter == "dynamo")
             layout = Layout.from_json(json_path.read_text())
             print(
                 f"wrote {onnx_path} (checked with onnx.checker) and {json_path}: inputs "

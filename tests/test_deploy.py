@@ -206,7 +206,7 @@ def test_a_normalised_tqc_run_folder_gives_predicts_actions_on_torch_and_onnx(tm
         obs, *_ = env.step(expected[-1])
     seen = raw.seen[:-1]
     on_torch, on_onnx = deploy.controller(run), None
-    onnx_path, json_path = deploy.export(run / "best_model.zip", tmp_path / "tqc.onnx")
+    onnx_path, json_path = deploy.export(run / "best_model.zip", tmp_path / "tqc.onnx", dynamo=False)
     assert json.loads(json_path.read_text())["normalization"]["clip"] == 5.0
     on_onnx = ContextController.from_onnx(onnx_path)
     in_memory = deploy.controller(model)  # its own VecNormalize
@@ -252,10 +252,13 @@ ONNX_CHECK = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def exported(models: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """Every case exported (TorchScript's exporter, the default), and CONTHER-v1 with torch.export's as well."""
+    """
+    Every case exported with TorchScript's exporter (twenty times faster to export), and CONTHER-v1 with
+    torch.export's too, the default (the demo agent's test and the command line's use it as well).
+    """
     folder = tmp_path_factory.mktemp("onnx")
-    files = {name: deploy.export(path, folder / f"{name}.onnx")[0] for name, path in models.items()}
-    files["conther_v1_k6 (dynamo)"] = deploy.export(models["conther_v1_k6"], folder / "k6_dynamo.onnx", dynamo=True)[0]
+    files = {name: deploy.export(path, folder / f"{name}.onnx", dynamo=False)[0] for name, path in models.items()}
+    files["conther_v1_k6 (dynamo)"] = deploy.export(models["conther_v1_k6"], folder / "k6_dynamo.onnx")[0]
     return files
 
 
@@ -345,7 +348,7 @@ def test_a_model_without_goal_observations_is_refused(tmp_path: Path) -> None:
     model = TD3("MlpPolicy", gym.make("Pendulum-v1"), buffer_size=10, device="cpu")
     model.save(tmp_path / "pendulum.zip")
     with pytest.raises(ValueError, match=r"deploy takes goal-env Dict observations"):
-        deploy.export(tmp_path / "pendulum.zip", tmp_path / "pendulum.onnx")
+        deploy.export(tmp_path / "pendulum.zip", tmp_path / "pendulum.onnx", dynamo=False)
     assert not (tmp_path / "pendulum.onnx").exists()
 
 
